@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from margsuit.server import bus, messages
+from margsuit.server import bus, messages, scheduling
 from margsuit.server.messages import ImuSample, Orientation, Pose
 from margsuit.server.run import Pipeline, RunConfig
 
@@ -75,11 +75,11 @@ def _measure(config: RunConfig, duration_s: float, with_imu: bool) -> Probe:
                     probe.pose_latency.append((now - published) * 1e-9)
 
         subscribers = [
-            session.declare_subscriber("margsuit/*/orientation/*", on_orientation),
-            session.declare_subscriber("margsuit/*/pose", on_pose),
+            bus.subscriber(session, "margsuit/*/orientation/*", on_orientation),
+            bus.subscriber(session, "margsuit/*/pose", on_pose),
         ]
         if with_imu:
-            subscribers.append(session.declare_subscriber("margsuit/*/imu/*", on_imu))
+            subscribers.append(bus.subscriber(session, "margsuit/*/imu/*", on_imu))
         pipeline = Pipeline(config, endpoint)
         try:
             probe.start_ns = time.time_ns() + int(1e18)  # ignore everything until warm-up ends
@@ -130,7 +130,7 @@ def _bus_baseline(n: int = 2000) -> np.ndarray:
             latencies.append((time.perf_counter_ns() - sent[0]) * 1e-9 / 2)
             got.set()
 
-        subscriber = session.declare_subscriber("margsuit/@bench/pong", on_echo)
+        subscriber = bus.subscriber(session, "margsuit/@bench/pong", on_echo)
         echo.start()
         ready.wait(10)
         publisher = bus.publisher(session, "margsuit/@bench/ping")
@@ -151,7 +151,7 @@ def _bus_baseline(n: int = 2000) -> np.ndarray:
 def _echo(endpoint: str, ready) -> None:
     with bus.open_session(connect=[endpoint]) as session:
         publisher = bus.publisher(session, "margsuit/@bench/pong")
-        subscriber = session.declare_subscriber("margsuit/@bench/ping", lambda s: publisher.put(s.payload.to_bytes()))
+        subscriber = bus.subscriber(session, "margsuit/@bench/ping", lambda s: publisher.put(s.payload.to_bytes()))
         time.sleep(0.5)
         ready.set()
         threading.Event().wait()
@@ -173,23 +173,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run")
+    # The bench's own subscriber is measuring equipment: it runs at real-time priority where
+    # permitted (its delays are then not counted as the pipeline's); the stages it starts
+    # begin at normal scheduling and take the policy of their run.
+    probe = scheduling.apply(scheduling.resolve("auto"), reset_on_fork=True)
+    default = scheduling.resolve("auto")
+    policies = ["normal", "realtime"] if default == "realtime" else ["normal"]
+    print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run; "
+          f"bench subscriber at {probe} scheduling; default stage scheduling here: {default}")
     baseline = _bus_baseline()
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
 
-    config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None)
-    probe = _measure(config, args.duration, with_imu=True)
-    p50, p99, pmax = _percentiles(probe.pose_latency)
-    lost_orientation, lost_ticks = _losses(probe, config)
-    print(f"latency, 1 suit at 200 Hz, sample published -> pose received ({len(probe.pose_latency)} poses):")
-    print(f"  p50 {p50:.2f} ms ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ms ({p99 / b99:.1f}x bus)  max {pmax:.2f} ms"
-          f"  lost: {lost_orientation} samples, {lost_ticks} poses   [target p99 <= 10 ms, zero loss]")
-    s50, s99, smax = _percentiles(probe.pose_lag)
-    print(f"  sample's slot time -> pose published (no bench subscriber in the path): p50 {s50:.2f} ms  p99 {s99:.2f} ms  max {smax:.2f} ms")
+    print("latency, 1 suit at 200 Hz, sample published -> pose received; and the sample's slot time -> pose published:")
+    for policy in policies:
+        config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy)
+        probe = _measure(config, args.duration, with_imu=True)
+        p50, p99, pmax = _percentiles(probe.pose_latency)
+        lost_orientation, lost_ticks = _losses(probe, config)
+        print(f"  {policy:8s} stages: p50 {p50:.2f} ms ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ms ({p99 / b99:.1f}x bus)  "
+              f"max {pmax:.2f} ms  lost: {lost_orientation} samples, {lost_ticks} poses ({len(probe.pose_latency)} poses)"
+              f"   [target p99 <= 10 ms, zero loss]")
+        s50, s99, smax = _percentiles(probe.pose_lag)
+        print(f"  {'':8s} slot time -> pose published (no bench subscriber in the path): p50 {s50:.2f} ms  "
+              f"p99 {s99:.2f} ms  max {smax:.2f} ms")
 
     capacity = 0
-    print("capacity, 15 sensors x 100 Hz per suit:")
+    print(f"capacity, 15 sensors x 100 Hz per suit, {default} stage scheduling (the default):")
     print("  suits  samples/s  lost samples  lost poses  lag p50 ms  lag p99 ms  real time")
     for suits in args.suits:
         config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None)

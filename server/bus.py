@@ -133,3 +133,15 @@ def open_session(
 def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher that blocks rather than drops when the network is congested."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def subscriber(session: zenoh.Session, key: str, callback, direct: bool = True) -> zenoh.Subscriber:
+    """A callback subscriber on a hot path.
+
+    ``direct``: the callback runs on Zenoh's network thread instead of a Python thread of its
+    own per subscriber (zenoh-python's default), which saves a thread hand-over (and a GIL
+    hand-over) per message. The callback must be short and must not block.
+    """
+    if direct:
+        return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
+    return session.declare_subscriber(key, callback)

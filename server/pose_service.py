@@ -84,7 +84,7 @@ class PoseService:
         self._stop = threading.Event()
 
     def __enter__(self) -> "PoseService":
-        self._subscribers.append(self.session.declare_subscriber("margsuit/*/orientation/*", self._on_orientation))
+        self._subscribers.append(bus.subscriber(self.session, "margsuit/*/orientation/*", self._on_orientation))
         self._subscribers.append(self.session.declare_subscriber("margsuit/*/command", self._on_command))
         self._flusher = threading.Thread(target=self._flush_loop, name="pose-flush", daemon=True)
         self._flusher.start()

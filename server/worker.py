@@ -144,7 +144,7 @@ class Worker:
         def on_sample(sample: zenoh.Sample, _key=key) -> None:
             inbox.put((_key, sample.payload.to_bytes()))
 
-        subscriber = self.session.declare_subscriber(bus.imu_key(suit, name), on_sample)
+        subscriber = bus.subscriber(self.session, bus.imu_key(suit, name), on_sample)
         publisher = bus.publisher(self.session, bus.orientation_key(suit, name))
         self.segments[key] = _Segment(suit, name, slot, subscriber, publisher)
         log.debug("worker %s runs %s", self.id, key)
