@@ -13,7 +13,7 @@ import logging
 import re
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 from margsuit.server import bus, messages
@@ -145,17 +145,27 @@ class _SuitChannels:
     status: object
     health: SensorHealthTracker
     status_seq: int = 0
+    truth_wanted: list = field(default_factory=list)  # per segment: a subscriber matches its truth key
+    listeners: list = field(default_factory=list)
 
 
 def _declare_channels(session, suit: str, segments: dict[int, str], truth: bool) -> _SuitChannels:
     names = [segments[i] for i in sorted(segments)]
-    return _SuitChannels(
+    channels = _SuitChannels(
         suit=suit,
         imu=[bus.publisher(session, bus.imu_key(suit, name)) for name in names],
         truth=[bus.publisher(session, bus.truth_key(suit, name)) for name in names] if truth else [],
         status=bus.publisher(session, bus.status_key(suit)),
         health=SensorHealthTracker(dict(segments)),
     )
+    # Truth is encoded and sent only while someone subscribes to it (the viewer, a recording).
+    channels.truth_wanted = [publisher.matching_status.matching for publisher in channels.truth]
+    for index, publisher in enumerate(channels.truth):
+        def on_matching(status, _index=index) -> None:
+            channels.truth_wanted[_index] = status.matching
+
+        channels.listeners.append(publisher.declare_matching_listener(on_matching))
+    return channels
 
 
 def publish_status(channels: _SuitChannels, source: str, events: list[str] = (), now: float | None = None) -> None:
@@ -172,7 +182,7 @@ def publish_status(channels: _SuitChannels, source: str, events: list[str] = (),
 
 def _undeclare(channels: list[_SuitChannels]) -> None:
     for suit in channels:
-        for publisher in (*suit.imu, *suit.truth, suit.status):
+        for publisher in (*suit.listeners, *suit.imu, *suit.truth, suit.status):
             try:
                 publisher.undeclare()
             except Exception:  # the session may be closing already
@@ -237,10 +247,11 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
                 if not buffers[k]:
                     refill(k)
                 q_row, gyr_row, acc_row, mag_row, flags_row = buffers[k].popleft()
-                for index, imu, truth in zip(indices, suit.imu, suit.truth):
+                for index, imu, truth, wanted in zip(indices, suit.imu, suit.truth, suit.truth_wanted):
                     imu.put(encode(ImuSample(t_ns, sample, gyr_row[index], acc_row[index], mag_row[index],
                                              flags_row[index], index)))
-                    truth.put(encode(Truth(t_ns, sample, q_row[index])))
+                    if wanted:
+                        truth.put(encode(Truth(t_ns, sample, q_row[index])))
                 suit.health.received_all(1, time.monotonic())
                 if any(flags_row):
                     for index in indices:
