@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from margsuit import __version__
-from margsuit.server import bus, messages
+from margsuit.server import bus, messages, scheduling
 from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.run")
@@ -109,6 +109,7 @@ class RunConfig:
     mapping: str | None = None  # serial source: "0=pelvis,1=torso,..." hub index -> segment
     speed: float = 1.0  # replay source only
     loop: bool = False  # replay source only
+    priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/scheduling.py)
 
     @property
     def suit_ids(self) -> list[str]:
@@ -118,8 +119,10 @@ class RunConfig:
 # ---- child processes ----
 
 
-def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop, ready, verbose: bool) -> None:
+def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop, ready, verbose: bool,
+           policy: str = "normal") -> None:
     """Entry of every stage process: Ctrl-C and SIGTERM go to the parent, which stops us in order."""
+    scheduling.apply(policy)  # before any thread is started, so that all of them inherit it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _keep_collections_short()
@@ -261,11 +264,13 @@ class Pipeline:
         self.stop_source = SharedFlag(self.context)
         self.stop_rest = SharedFlag(self.context)
         self.processes: dict[str, multiprocessing.Process] = {}
+        self.policy = scheduling.resolve(config.priority)
 
     def _spawn(self, name: str, target, stop, **kwargs) -> multiprocessing.Process:
         ready = SharedFlag(self.context)
         process = self.context.Process(
-            target=_child, args=(name, target, kwargs, stop, ready, self.verbose), name=f"margsuit-{name}", daemon=False
+            target=_child, args=(name, target, kwargs, stop, ready, self.verbose, self.policy), name=f"margsuit-{name}",
+            daemon=False
         )
         process.start()
         process.ready = ready  # type: ignore[attr-defined]
@@ -433,8 +438,9 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                                 body_height=config.height_m)
                 viewer.__enter__()
                 log.info("viewer on %s", viewer.url)
-            log.info("running %d suit(s) from %s at %g Hz with %d workers%s; Ctrl-C stops", config.suits,
-                     config.source, config.rate_hz, config.workers, f", recording to {config.record}" if config.record else "")
+            log.info("running %d suit(s) from %s at %g Hz with %d workers (%s scheduling)%s; Ctrl-C stops", config.suits,
+                     config.source, config.rate_hz, config.workers, pipeline.policy,
+                     f", recording to {config.record}" if config.record else "")
             if on_started is not None:
                 on_started(pipeline)
             # --duration counts from the first samples, not from the processes' start-up.
@@ -491,6 +497,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serial source: which hub index is on which segment (default: DESIGN.md's order, 0=pelvis ... 14=foot_r)")
     parser.add_argument("--speed", type=float, default=1.0, help="replay source: speed (0 = as fast as possible)")
     parser.add_argument("--loop", action="store_true", help="replay source: loop")
+    parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
+                        help="stage scheduling: auto (real-time when the OS permits), realtime, normal (default auto)")
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -504,6 +512,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         headless=args.headless, duration_s=args.duration, host=args.host, port=args.port, connect=args.connect,
         listen=args.listen, seed=args.seed, filter_name=args.filter, calibrate=calibrate, speed=args.speed, loop=args.loop,
         calibration=args.calibration, body=args.body, height_m=args.height, mapping=args.mapping,
+        priority=args.priority,
     )
 
 

@@ -1,0 +1,83 @@
+"""Stage scheduling: ``--priority realtime`` puts every thread of every stage under SCHED_RR."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+
+import pytest
+
+from margsuit.server import scheduling
+
+from conftest import margsuit_command
+
+pytestmark = pytest.mark.slow
+
+
+def _stage_threads(parent: int) -> dict[int, list[int]]:
+    """Thread ids of every child process of ``parent``."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            if ppid == parent:
+                children[int(entry)] = [int(t) for t in os.listdir(f"/proc/{entry}/task")]
+        except (OSError, ValueError):
+            continue
+    return children
+
+
+def _policies_while_running(endpoint: str, priority: str) -> dict[int, set[str]]:
+    process = subprocess.Popen(
+        margsuit_command("run", "--headless", "--duration", "6", "--listen", endpoint, "--priority", priority),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        time.sleep(4.0)  # stages up and their Zenoh sessions open
+        policies: dict[int, set[str]] = {}
+        for pid, threads in _stage_threads(process.pid).items():
+            with open(f"/proc/{pid}/cmdline") as f:
+                if "multiprocessing.spawn" not in f.read():
+                    continue  # multiprocessing's resource tracker is not a stage
+            seen = set()
+            for tid in threads:
+                try:
+                    seen.add(scheduling.current(tid))
+                except OSError:
+                    pass  # a thread that ended meanwhile
+            policies[pid] = seen
+        output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, output[-3000:]
+    assert f"({'realtime' if priority == 'realtime' else 'normal'} scheduling)" in output, output[-3000:]
+    return policies
+
+
+def test_realtime_stages_run_every_thread_under_sched_rr(endpoint, run_cli):
+    if not scheduling.realtime_permitted():
+        result = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--priority", "realtime")
+        assert result.returncode == 2
+        assert "real-time scheduling is not permitted" in result.stderr
+        assert "Traceback" not in result.stderr
+        return
+    policies = _policies_while_running(endpoint, "realtime")
+    assert len(policies) >= 5, policies  # recorder, pose, 2 workers, source
+    assert all(seen == {"realtime"} for seen in policies.values()), policies
+
+
+def test_normal_stages_stay_normal(endpoint):
+    policies = _policies_while_running(endpoint, "normal")
+    assert len(policies) >= 5, policies
+    assert all(seen == {"normal"} for seen in policies.values()), policies
+
+
+def test_an_unknown_priority_is_refused(run_cli, endpoint):
+    result = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--priority", "fastest")
+    assert result.returncode == 2
+    assert "--priority" in result.stderr and "Traceback" not in result.stderr
