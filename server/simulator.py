@@ -1,7 +1,8 @@
 """A simulated person wearing 15 MARG sensors: truth and measurements, pure numpy.
 
-The person stands still in the N-pose (upright, arms down, facing +x) for the first
-``STILL_S`` seconds, then repeats a 35 s program: walk, turn on the spot, walk back, squat,
+The person stands still in the N-pose (upright, arms down, facing ``facing_deg``, default +x)
+for the first ``STILL_S`` seconds (optionally followed by a held T-pose or forward bend, for a
+two-pose calibration), then repeats a 35 s program: walk, turn on the spot, walk back, squat,
 swing the arms, turn again, stand still. Every joint angle is a smooth function of time,
 so the angular rate and the linear acceleration come from central differences of the
 analytic motion (error ~1e-6 of the signal). Each sensor sits on its segment with a
@@ -30,6 +31,9 @@ GRAVITY = 9.81  # m/s^2
 STILL_S = 3.0  # s of N-pose at the start
 DIFFERENCE_STEP_S = 5e-4  # s, step of the central differences
 DEGREE = np.pi / 180.0
+SECOND_POSE_MOVE_S, SECOND_POSE_HOLD_S = 1.0, 3.0  # s to move into (and out of) the second pose, s held
+SECOND_POSE_S = 2 * SECOND_POSE_MOVE_S + SECOND_POSE_HOLD_S
+FORWARD_BEND = 60.0 * DEGREE  # rad, trunk pitch of the forward bend
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,8 @@ class SimulatorParams:
     disturbance_ut: float = 40.0  # uT, peak extra field at the disturbance centre
     disturbance_radius_m: float = 0.35  # m, Gaussian radius of the disturbance
     extra_still_s: float | None = None  # s of N-pose after STILL_S; None: 0..2 s from the seed
+    facing_deg: float = 0.0  # deg, the wearer's facing direction in E (from +x toward +y)
+    second_pose: str | None = None  # "tpose" | "forward_bend": held after the N-pose, before the program
 
 
 # ---- motion: joint angles as smooth functions of time ----
@@ -206,6 +212,25 @@ def _add_arm_swings(angles, local, weight):
     angles[:, INDEX["head"], YAW] += weight * 35 * DEGREE * np.sin(2 * np.pi * local / 4.0)
 
 
+def _add_second_pose(q_E_B: np.ndarray, in_pose: np.ndarray, second: str) -> None:
+    """Turn the arms up (T-pose) or the trunk forward (forward bend) while 0 <= in_pose < SECOND_POSE_S."""
+    share = _smootherstep(in_pose / SECOND_POSE_MOVE_S) - _smootherstep(
+        (in_pose - SECOND_POSE_MOVE_S - SECOND_POSE_HOLD_S) / SECOND_POSE_MOVE_S
+    )
+    if second == "tpose":
+        turns = {name: (np.array([sign, 0.0, 0.0]), 90.0 * DEGREE)
+                 for side, sign in ((_L, 1.0), (_R, -1.0)) for name in ("upper_arm" + side, "forearm" + side, "hand" + side)}
+    elif second == "forward_bend":
+        upper = ("pelvis", "torso", "head", "upper_arm_l", "forearm_l", "hand_l", "upper_arm_r", "forearm_r", "hand_r")
+        turns = {name: (np.array([0.0, 1.0, 0.0]), FORWARD_BEND) for name in upper}
+    else:
+        raise ValueError(f"unknown second pose {second!r}")
+    for name, (axis, angle) in turns.items():
+        # Before the program starts every segment stands in the N-pose: turn each in its own frame.
+        index = INDEX[name]
+        q_E_B[:, index] = quat.multiply(q_E_B[:, index], quat.from_axis_angle(axis, angle * share))
+
+
 # ---- sensors ----
 
 
@@ -275,7 +300,19 @@ class Simulator:
 
     def truth(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """q_E_B (n,15,4), q_E_S (n,15,4) and sensor positions (n,15,3) at times t_s."""
-        q_E_B, root = body_motion(self.program_time(t_s), self.body)
+        motion_time = self.program_time(t_s)
+        second = self.params.second_pose
+        if second is not None:
+            # The second pose is held after the N-pose; the program starts after it.
+            in_pose = motion_time - STILL_S
+            motion_time = np.where(in_pose < 0, motion_time, STILL_S + np.maximum(in_pose - SECOND_POSE_S, 0.0))
+        q_E_B, root = body_motion(motion_time, self.body)
+        if second is not None:
+            _add_second_pose(q_E_B, in_pose, second)
+        if self.params.facing_deg:
+            facing = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), self.params.facing_deg * DEGREE)
+            q_E_B = quat.multiply(facing, q_E_B)
+            root = quat.rotate(facing, root)
         joints = forward_kinematics(self.body, q_E_B, root)
         positions = joints + quat.rotate(q_E_B, self.sensor_levers)
         return q_E_B, quat.multiply(q_E_B, self.q_B_S), positions
