@@ -33,6 +33,8 @@ from margsuit.skeleton.tomlfile import read_toml, write_lines
 
 POSES: tuple[str, ...] = ("npose", "tpose")
 SECOND_POSES: tuple[str, ...] = ("tpose", "forward_bend")
+# What ``run --calibrate`` and the viewer's calibrate command accept: one pose, or the N-pose then a second pose.
+FLOWS: tuple[str, ...] = (*POSES, *(f"npose+{second}" for second in SECOND_POSES))
 
 STILL_ANGLE = math.radians(5.0)  # rad, largest orientation spread accepted in a still pose
 STILL_RATE = 0.2  # rad/s, largest mean angular rate accepted in a still pose (a short twitch passes)
@@ -55,6 +57,14 @@ TURN_AXES: dict[str, dict[str, np.ndarray]] = {
 
 class CalibrationError(UserError):
     """A calibration that cannot be trusted (the wearer moved, no data, a bad file)."""
+
+
+def parse_flow(flow: str) -> tuple[str, str | None]:
+    """'npose' -> ('npose', None), 'npose+tpose' -> ('npose', 'tpose'); CalibrationError names the choices."""
+    if flow not in FLOWS:
+        raise CalibrationError(f"unknown calibration {flow!r}; use one of {', '.join(FLOWS)}")
+    first, _, second = flow.partition("+")
+    return first, second or None
 
 
 def reference_pose(pose: str) -> np.ndarray:
@@ -275,6 +285,7 @@ def calibrate_hinges(
     q_E_S_npose: np.ndarray,
     q_E_S_motion: np.ndarray,
     gyr_npose: np.ndarray | None = None,
+    every_joint: bool = True,
 ) -> Calibration:
     """Calibrate from a still N-pose and any motion that bends knees and elbows (walking, sitting).
 
@@ -286,6 +297,8 @@ def calibrate_hinges(
     farther than it hyperextends; in the proximal sensor the axis is rotate(q_rel(N), axis_S2).
     With the N-pose vertical this fixes q_S_B of thighs, shanks, upper arms and forearms (TRIAD);
     the other segments take the wearer's heading shown by those (a common earth frame).
+    With ``every_joint`` False a joint that did not bend keeps the one-pose alignment with that
+    heading instead of refusing the calibration (walking bends the knees, not always the elbows).
     """
     first_mean, present = _still_mean(q_E_S_npose, gyr_npose, "npose")
     motion = np.asarray(q_E_S_motion, dtype=float)
@@ -310,6 +323,8 @@ def calibrate_hinges(
         _, singular, directions = np.linalg.svd(turn, full_matrices=False)
         spread = singular / math.sqrt(turn.shape[0])  # rad, rms along each principal direction
         if spread[0] < HINGE_RANGE:
+            if not every_joint:
+                continue
             raise CalibrationError(
                 f"calibration refused: the joint between {proximal_name} and {distal_name} bent only "
                 f"{math.degrees(spread[0]):.0f} deg rms in the motion (at least {math.degrees(HINGE_RANGE):.0f} "
@@ -324,7 +339,10 @@ def calibrate_hinges(
         q_S_B[proximal] = _triad(up_S[proximal], axis_proximal, _Z, axis_B)
         resolved[[proximal, distal]] = True
     if not np.any(resolved):
-        raise CalibrationError("calibration refused: no thigh and shank or upper arm and forearm pair is present")
+        raise CalibrationError(
+            "calibration refused: no thigh and shank or upper arm and forearm pair is present"
+            + ("" if every_joint else " and bent")
+        )
     return _finish(first_mean, present, q_S_B, resolved, "npose+hinges")
 
 
