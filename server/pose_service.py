@@ -6,6 +6,14 @@ sensors of a hub frame, or of a simulator tick, share t), or after ``FLUSH_S`` w
 arrived (a silent sensor never stalls the avatar). Calibration: ``calibrate`` collects the
 orientations of a still wearer and derives q_S_B (skeleton/calibration.py); it can run from
 the start of a session (``run --calibrate``) or on a ``calibrate`` command from the viewer.
+
+- One pose (``npose``, ``tpose``): the next CALIBRATION_WINDOW_S must be still, else refused.
+  After an N-pose the next REFINE_S of motion is kept: if it bends the knees (a few steps), the
+  hinge axes give the wearer's facing and the limbs' alignment (calibrate_hinges) and replace
+  the one-pose result, which had to assume the wearer faced +x.
+- Two poses (``npose+tpose``, ``npose+forward_bend``): the first window is the N-pose (still,
+  else refused); then the service watches for the next still window in the second pose and
+  calibrates from both (calibrate_two_pose); none within SECOND_POSE_TIMEOUT_S is refused.
 """
 
 from __future__ import annotations
@@ -21,7 +29,14 @@ import zenoh
 from margsuit.server import bus, messages
 from margsuit.server.messages import CalibrationRecord, Command, Orientation, Pose
 from margsuit.skeleton.body import BodyModel
-from margsuit.skeleton.calibration import Calibration, CalibrationError, calibrate
+from margsuit.skeleton.calibration import (
+    Calibration,
+    CalibrationError,
+    calibrate,
+    calibrate_hinges,
+    calibrate_two_pose,
+    parse_flow,
+)
 from margsuit.skeleton.posture import compute_posture
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 
@@ -31,15 +46,27 @@ FLUSH_S = 0.25  # publish an incomplete pose after this long (s)
 ACTIVE_S = 1.0  # a segment silent this long no longer holds poses back (s)
 CALIBRATION_WINDOW_S = 1.5  # stillness window a calibration uses (s of sensor time)
 CALIBRATION_SETTLE_S = 0.5  # skip this long after the start before a start-up calibration (s)
+SECOND_POSE_TIMEOUT_S = 15.0  # the second pose of a two-pose calibration must be held within this (s)
+SECOND_POSE_CHECK_S = 0.1  # how often the window is tested for the second pose (s of sensor time)
+REFINE_S = 6.0  # motion after an N-pose used to find the facing from the knees (s of sensor time)
 
 
 @dataclass
 class _Capture:
-    """Orientations collected for a calibration in progress."""
+    """Orientations collected for a calibration in progress.
 
-    pose: str
+    stage "first": the first (or only) still pose; "second": watching for the second pose;
+    "refine": motion after a one-pose N-pose, for the hinge axes.
+    """
+
+    flow: str
+    stage: str = "first"
     start_t_ns: int | None = None
     samples: list[np.ndarray] = field(default_factory=list)
+    times: list[int] = field(default_factory=list)
+    first: np.ndarray | None = None  # (T, 15, 4) the N-pose, once taken
+    next_check_t_ns: int = 0
+    last_refusal: str = ""
 
 
 @dataclass
@@ -140,9 +167,14 @@ class PoseService:
         with self.lock:
             suit = self._suit(suit_name)
             if command.action == "calibrate":
-                pose = str(command.args.get("pose", "npose"))
-                suit.capture = _Capture(pose)
-                log.info("%s: calibrating (%s), hold still for %.1f s", suit_name, pose, CALIBRATION_WINDOW_S)
+                flow = str(command.args.get("pose", "npose"))
+                try:
+                    parse_flow(flow)
+                except CalibrationError as error:
+                    log.warning("%s: %s", suit_name, error)
+                    return
+                suit.capture = _Capture(flow)
+                log.info("%s: calibrating (%s), hold still for %.1f s", suit_name, flow, CALIBRATION_WINDOW_S)
             elif command.action == "heading_reset":
                 suit.calibration = suit.calibration.with_heading_reset(suit.q_E_S)
                 self._publish_calibration(suit, "heading_reset", suit.last_pose_t_ns)
@@ -197,16 +229,74 @@ class PoseService:
         if capture.start_t_ns is None:
             capture.start_t_ns = t_ns
         capture.samples.append(suit.q_E_S.copy())
-        if t_ns - capture.start_t_ns < CALIBRATION_WINDOW_S * 1e9:
+        capture.times.append(t_ns)
+        elapsed_s = (t_ns - capture.start_t_ns) / 1e9
+        if capture.stage == "first":
+            if elapsed_s >= CALIBRATION_WINDOW_S:
+                self._first_pose(suit, capture, t_ns)
+        elif capture.stage == "second":
+            self._second_pose(suit, capture, t_ns, elapsed_s)
+        elif elapsed_s >= REFINE_S:
+            suit.capture = None
+            try:
+                refined = calibrate_hinges(capture.first, np.stack(capture.samples), every_joint=False)
+            except CalibrationError as error:
+                log.warning("%s: kept the N-pose calibration, which takes the wearer as facing +x: the %.0f s "
+                            "after it did not show the facing (%s); take a few steps after the N-pose",
+                            suit.name, REFINE_S, error)
+                return
+            suit.calibration = refined
+            log.info("%s: calibrated (npose+hinges): the knees and elbows of the %.0f s after the N-pose gave the "
+                     "wearer's facing", suit.name, REFINE_S)
+            self._publish_calibration(suit, "npose+hinges", t_ns)
+
+    def _first_pose(self, suit: _Suit, capture: _Capture, t_ns: int) -> None:
+        first, second = parse_flow(capture.flow)
+        samples = np.stack(capture.samples)
+        try:
+            calibration = calibrate(samples, pose=first)
+        except CalibrationError as error:
+            suit.capture = None
+            log.warning("%s: calibration (%s) refused: %s", suit.name, capture.flow, error)
+            return
+        if second is None:
+            suit.calibration = calibration
+            log.info("%s: calibrated (%s) from %d poses", suit.name, first, len(samples))
+            self._publish_calibration(suit, first, t_ns)
+            if first != "npose":
+                suit.capture = None
+                return
+        else:
+            log.info("%s: npose taken; now hold the %s still for %.1f s", suit.name, second, CALIBRATION_WINDOW_S)
+        capture.first = samples
+        capture.stage = "second" if second else "refine"
+        capture.start_t_ns, capture.samples, capture.times = t_ns, [], []
+
+    def _second_pose(self, suit: _Suit, capture: _Capture, t_ns: int, elapsed_s: float) -> None:
+        """Test the last CALIBRATION_WINDOW_S for a still second pose every SECOND_POSE_CHECK_S."""
+        _, second = parse_flow(capture.flow)
+        window_ns = CALIBRATION_WINDOW_S * 1e9
+        while capture.times and t_ns - capture.times[0] > window_ns:
+            capture.times.pop(0)
+            capture.samples.pop(0)
+        if elapsed_s >= SECOND_POSE_TIMEOUT_S:
+            suit.capture = None
+            log.warning("%s: calibration (%s) refused: no still %s within %.0f s after the npose (last: %s); "
+                        "hold the %s still for %.1f s", suit.name, capture.flow, second, SECOND_POSE_TIMEOUT_S,
+                        capture.last_refusal or "no window", second, CALIBRATION_WINDOW_S)
+            return
+        if elapsed_s * 1e9 < window_ns or t_ns < capture.next_check_t_ns:
+            return
+        capture.next_check_t_ns = t_ns + int(SECOND_POSE_CHECK_S * 1e9)
+        try:
+            calibration = calibrate_two_pose(capture.first, np.stack(capture.samples), second)
+        except CalibrationError as error:
+            capture.last_refusal = str(error)  # still moving, or not yet in the second pose
             return
         suit.capture = None
-        try:
-            suit.calibration = calibrate(np.stack(capture.samples), pose=capture.pose)
-        except CalibrationError as error:
-            log.warning("%s: calibration (%s) refused: %s", suit.name, capture.pose, error)
-            return
-        log.info("%s: calibrated (%s) from %d poses", suit.name, capture.pose, len(capture.samples))
-        self._publish_calibration(suit, capture.pose, t_ns)
+        suit.calibration = calibration
+        log.info("%s: calibrated (%s)", suit.name, capture.flow)
+        self._publish_calibration(suit, capture.flow, t_ns)
 
     def _save(self, suit: _Suit) -> None:
         """Store a new calibration in the calibration file, one per suit beyond the first."""

@@ -102,7 +102,7 @@ class RunConfig:
     listen: str = DEFAULT_LISTEN
     seed: int = 0
     filter_name: str = "marins"
-    calibrate: str | None = None  # "npose" | "tpose" | None
+    calibrate: str | None = None  # "npose" | "tpose" | "npose+tpose" | "npose+forward_bend" | None
     calibration: str | None = None  # TOML file: loaded at start when it exists, saved on every calibration
     body: str | None = None  # TOML body model (segment lengths)
     height_m: float = 1.75  # wearer's height when no body file is given
@@ -155,8 +155,10 @@ def _announce(session, name: str, ready):
     return token
 
 
-def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, mapping, wait_for: list[str], stop, ready) -> None:
+def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, mapping, wait_for: list[str], stop, ready,
+                 calibrate: str | None = None) -> None:
     from margsuit.server.acquisition import default_mapping, parse_mapping, parse_source_spec, run_acquisition
+    from margsuit.server.simulator import SimulatorParams
 
     parsed = parse_source_spec(spec)
     mapping = parse_mapping(mapping) if mapping else None
@@ -172,7 +174,10 @@ def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, 
 
                 run_replay(session, parsed.path, speed=speed, loop=loop, stop=stop)
             else:
-                run_acquisition(session, parsed, suits, rate_hz, seed, stop, mapping=mapping)
+                # The simulated wearer holds the second pose that a two-pose calibration asks for.
+                second = calibrate.partition("+")[2] if calibrate else ""
+                params = SimulatorParams(second_pose=second) if second else None
+                run_acquisition(session, parsed, suits, rate_hz, seed, stop, mapping=mapping, simulator_params=params)
         finally:
             token.undeclare()
 
@@ -300,6 +305,7 @@ class Pipeline:
         self._spawn(
             "source", source_stage, self.stop_source, connect=connect, listen=listen, spec=c.source, suits=c.suit_ids,
             rate_hz=c.rate_hz, seed=c.seed, speed=c.speed, loop=c.loop, mapping=c.mapping, wait_for=waiting,
+            calibrate=c.calibrate,
         )
 
     def worker_pids(self) -> dict[str, int]:
@@ -370,8 +376,10 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"--rate must be positive (got {config.rate_hz})")
     if config.duration_s is not None and config.duration_s <= 0:
         raise UserError(f"--duration must be positive (got {config.duration_s})")
-    if config.calibrate not in (None, "npose", "tpose"):
-        raise UserError(f"--calibrate must be npose, tpose or none (got {config.calibrate!r})")
+    from margsuit.skeleton.calibration import FLOWS
+
+    if config.calibrate is not None and config.calibrate not in FLOWS:
+        raise UserError(f"--calibrate must be {', '.join(FLOWS)} or none (got {config.calibrate!r})")
     from margsuit.estimator import FILTER_NAMES
 
     if config.filter_name not in FILTER_NAMES:
@@ -481,8 +489,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"Zenoh endpoint that workers and other machines connect to (default {DEFAULT_LISTEN})")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     parser.add_argument("--filter", default="marins", help="estimator filter (default marins)")
-    parser.add_argument("--calibrate", default="auto", help="npose | tpose | none: calibrate from the first seconds "
-                        "(default: npose for the simulator, none otherwise)")
+    parser.add_argument("--calibrate", default="auto", help="npose | tpose | npose+tpose | npose+forward_bend | none: "
+                        "calibrate from the first seconds: stand still in the (first) pose, then hold the second pose "
+                        "or, after an N-pose, take a few steps (default: npose for the simulator, none otherwise)")
     parser.add_argument("--calibration", metavar="FILE.toml",
                         help="calibration file: applied at start when it exists, written on every new calibration")
     parser.add_argument("--body", metavar="FILE.toml", help="body model (segment lengths, m)")
