@@ -39,6 +39,8 @@ COLORS = {"center": (150, 150, 165), "left": (40, 110, 235), "right": (235, 105,
 SILENT_COLOR = (210, 40, 40)
 JOINT_COLOR = (45, 45, 50)
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "max")  # "max" = speed 0, as fast as possible
+# Calibration menu label -> the pose service's calibration (the two-pose one: hold the T-pose after the N-pose).
+CALIBRATION_CHOICES = {"N-pose": "npose", "T-pose": "tpose", "N-pose, then T-pose": "npose+tpose"}
 PLOT_HZ = 10.0  # plot refresh, Hz
 PANEL_HZ = 2.0  # panel text refresh, Hz
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")
@@ -378,7 +380,7 @@ class Viewer:
             self._workers_text = gui.add_markdown(panel.workers_markdown({}))
 
         with gui.add_folder("Calibrate"):
-            self._pose_choice = gui.add_dropdown("Pose", ("N-pose", "T-pose"), initial_value="N-pose")
+            self._pose_choice = gui.add_dropdown("Pose", tuple(CALIBRATION_CHOICES), initial_value="N-pose")
             self._calibrate_all = gui.add_checkbox("All suits", initial_value=False)
             self._calibrate_button = gui.add_button("Calibrate")
             self._heading_button = gui.add_button("Heading reset")
@@ -637,14 +639,14 @@ class Viewer:
         """Count down in the panel, then send calibrate with the chosen pose."""
         if self._countdown is not None and self._countdown.is_alive():
             return
-        pose = "tpose" if self._pose_choice.value == "T-pose" else "npose"
+        pose = CALIBRATION_CHOICES.get(self._pose_choice.value, "npose")
         self._countdown = threading.Thread(target=self._count_down, args=(pose,), name="calibrate-countdown", daemon=True)
         self._countdown.start()
 
     def _count_down(self, pose: str) -> None:
         self._calibrate_button.disabled = True
         try:
-            label = "N-pose" if pose == "npose" else "T-pose"
+            label = next(label for label, value in CALIBRATION_CHOICES.items() if value == pose)
             remaining = self.countdown_s
             while remaining > 0:
                 self._calibrate_text.content = f"**Hold the {label}: calibrating in {math.ceil(remaining)} s**"
