@@ -19,9 +19,13 @@ DATA = pathlib.Path(__file__).parent / "data" / "fullbody_excerpt.npz"
 # Anatomical ranges (deg): knees hyperextend a little, elbows up to some 10-15 deg in many people.
 KNEE_RANGE = (-15.0, 150.0)
 ELBOW_RANGE = (-15.0, 150.0)
-# After 85 s of vigorous motion the shipped 6-axis orientations of the arm sensors let the left
-# elbow read down to -35 deg (heading drift between upper-arm and forearm sensors, soft tissue):
-# over the whole recording we only ask that the elbows stay within this wider band.
+# From about 90 s (fast walking or jogging, arms swinging) the elbows read down to -35 deg (left)
+# and -26 deg (right) at the back of each swing. Not mainly heading drift of the 6-axis estimates:
+# the gyroscopes alone, integrated from the still stand at 86-88 s (no heading reference at all),
+# give -25 and -20 deg, and margsuit's own 6-axis filter does no better (-34); the elbow axes that
+# the relative motion implies differ by 26-52 deg between the first and the second half
+# (tests/data/fullbody_elbow_diagnosis.py). So the sensors themselves turn that way relative to
+# each other; over the whole recording the elbows are only held to this wider band.
 ELBOW_RANGE_LATE = (-40.0, 150.0)
 FRESH = 85.0  # s, end of the stretch in which the calibration is fresh
 
