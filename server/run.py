@@ -158,7 +158,6 @@ def _announce(session, name: str, ready):
 def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, mapping, wait_for: list[str], stop, ready,
                  calibrate: str | None = None) -> None:
     from margsuit.server.acquisition import default_mapping, parse_mapping, parse_source_spec, run_acquisition
-    from margsuit.server.simulator import SimulatorParams
 
     parsed = parse_source_spec(spec)
     mapping = parse_mapping(mapping) if mapping else None
@@ -176,7 +175,11 @@ def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, 
             else:
                 # The simulated wearer holds the second pose that a two-pose calibration asks for.
                 second = calibrate.partition("+")[2] if calibrate else ""
-                params = SimulatorParams(second_pose=second) if second else None
+                params = None
+                if second and parsed.kind == "sim":
+                    from margsuit.server.simulator import SimulatorParams
+
+                    params = SimulatorParams(second_pose=second)
                 run_acquisition(session, parsed, suits, rate_hz, seed, stop, mapping=mapping, simulator_params=params)
         finally:
             token.undeclare()
