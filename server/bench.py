@@ -1,7 +1,10 @@
 """``margsuit bench``: the whole pipeline's latency and capacity on this machine.
 
-Latency: a sample's publication (its arrival at the bench's own subscriber) to the arrival of
-the pose that contains it, p50/p99/max, at one suit at 200 Hz; the baseline is the bare bus
+Latency: a sample's publication to the arrival of the pose that contains it at the bench's own
+subscriber, p50/p99/max, at one suit at 200 Hz. The simulator stamps a sample with the wall time
+of its slot and publishes it then, so the latency is pose arrival - the sample's t_ns (a source
+that wakes late counts against the pipeline). Measured under normal and, where permitted,
+real-time stage scheduling (server/scheduling.py), in the same run. The baseline is the bare bus
 (one hop of a message of the same size between two processes), measured in the same run, and
 the pipeline's figures are printed as ratios to it. Capacity: the largest number of simulated
 suits (15 sensors at 100 Hz) whose every sample becomes an orientation and every tick a pose,
@@ -22,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from margsuit.server import bus, messages, scheduling
-from margsuit.server.messages import ImuSample, Orientation, Pose
+from margsuit.server.messages import Orientation, Pose
 from margsuit.server.run import Pipeline, RunConfig
 
 REALTIME_P99_S = 0.100
@@ -33,8 +36,7 @@ WARMUP_S = 2.0
 class Probe:
     """What the bench's subscriber saw during one run."""
 
-    imu_arrival: dict[tuple[str, int], float] = field(default_factory=dict)  # (suit, t_ns) -> first arrival
-    pose_latency: list[float] = field(default_factory=list)  # s, imu arrival -> pose arrival
+    pose_latency: list[float] = field(default_factory=list)  # s, the sample's slot time -> pose arrival
     pose_lag: list[float] = field(default_factory=list)  # s, pose publication (source_ns) - sensor time
     pose_ticks: dict[str, set[int]] = field(default_factory=dict)
     orientation_seqs: dict[str, list[int]] = field(default_factory=dict)
@@ -42,18 +44,11 @@ class Probe:
     start_ns: int = 0  # samples before this sensor time are warm-up
 
 
-def _measure(config: RunConfig, duration_s: float, with_imu: bool) -> Probe:
+def _measure(config: RunConfig, duration_s: float) -> Probe:
     """Run the pipeline headless for ``duration_s`` and probe it."""
     endpoint = bus.free_tcp_endpoint()
     probe = Probe()
     with bus.open_session(listen=[endpoint]) as session:
-        def on_imu(sample):
-            now = time.time_ns()
-            suit = str(sample.key_expr).split("/")[1]
-            message = messages.decode(ImuSample, sample.payload.to_bytes())
-            with probe.lock:
-                probe.imu_arrival.setdefault((suit, message.t_ns), now)
-
         def on_orientation(sample):
             key = str(sample.key_expr)
             message = messages.decode(Orientation, sample.payload.to_bytes())
@@ -70,16 +65,12 @@ def _measure(config: RunConfig, duration_s: float, with_imu: bool) -> Probe:
             with probe.lock:
                 probe.pose_ticks.setdefault(suit, set()).add(message.t_ns)
                 probe.pose_lag.append((message.source_ns - message.t_ns) * 1e-9)
-                published = probe.imu_arrival.pop((suit, message.t_ns), None)
-                if published is not None:
-                    probe.pose_latency.append((now - published) * 1e-9)
+                probe.pose_latency.append((now - message.t_ns) * 1e-9)
 
         subscribers = [
             bus.subscriber(session, "margsuit/*/orientation/*", on_orientation),
             bus.subscriber(session, "margsuit/*/pose", on_pose),
         ]
-        if with_imu:
-            subscribers.append(bus.subscriber(session, "margsuit/*/imu/*", on_imu))
         pipeline = Pipeline(config, endpoint)
         try:
             probe.start_ns = time.time_ns() + int(1e18)  # ignore everything until warm-up ends
@@ -185,17 +176,17 @@ def main(args: argparse.Namespace) -> int:
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
 
-    print("latency, 1 suit at 200 Hz, sample published -> pose received; and the sample's slot time -> pose published:")
+    print("latency, 1 suit at 200 Hz: sample published (its slot time) -> pose received by the bench; -> pose published:")
     for policy in policies:
         config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy)
-        probe = _measure(config, args.duration, with_imu=True)
+        probe = _measure(config, args.duration)
         p50, p99, pmax = _percentiles(probe.pose_latency)
         lost_orientation, lost_ticks = _losses(probe, config)
         print(f"  {policy:8s} stages: p50 {p50:.2f} ms ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ms ({p99 / b99:.1f}x bus)  "
               f"max {pmax:.2f} ms  lost: {lost_orientation} samples, {lost_ticks} poses ({len(probe.pose_latency)} poses)"
               f"   [target p99 <= 10 ms, zero loss]")
         s50, s99, smax = _percentiles(probe.pose_lag)
-        print(f"  {'':8s} slot time -> pose published (no bench subscriber in the path): p50 {s50:.2f} ms  "
+        print(f"  {'':8s} -> pose published (the bench's subscriber not in the path): p50 {s50:.2f} ms  "
               f"p99 {s99:.2f} ms  max {smax:.2f} ms")
 
     capacity = 0
@@ -203,7 +194,7 @@ def main(args: argparse.Namespace) -> int:
     print("  suits  samples/s  lost samples  lost poses  lag p50 ms  lag p99 ms  real time")
     for suits in args.suits:
         config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None)
-        probe = _measure(config, args.duration, with_imu=False)
+        probe = _measure(config, args.duration)
         lost_orientation, lost_ticks = _losses(probe, config)
         lag50, lag99, _ = _percentiles(probe.pose_lag)
         ok = lost_orientation == 0 and lost_ticks == 0 and lag99 <= REALTIME_P99_S * 1e3
