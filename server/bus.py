@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import re
 import socket
+import threading
+import time
 from collections.abc import Iterator, Sequence
 
 import zenoh
@@ -95,6 +98,113 @@ def port_in_use(endpoint: str) -> bool:
         except OSError:
             return True
     return False
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    """Host and port of a tcp/udp endpoint (``?metadata#config`` suffixes dropped), else None."""
+    protocol, _, address = endpoint.partition("/")
+    if protocol not in ("tcp", "udp"):
+        return None
+    host, _, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def listen_towards(connect: Sequence[str]) -> str:
+    """A listen endpoint, any port, on the interface that reaches the first tcp connect endpoint.
+
+    Peers gossip their listening locators and connect to each other directly: a worker that
+    listened on loopback could not be reached by a worker on a third machine, and the two would
+    not see each other's liveliness tokens (each would compute its own assignment). No route yet:
+    every interface (``tcp/0.0.0.0:0``); no tcp endpoint: loopback.
+    """
+    target = next((hp for e in connect if e.startswith("tcp/") and (hp := _host_port(e))), None)
+    if target is None:
+        return LOOPBACK_ANY_PORT
+    try:
+        family, _, _, _, sockaddr = socket.getaddrinfo(*target, type=socket.SOCK_DGRAM)[0]
+        with socket.socket(family, socket.SOCK_DGRAM) as s:
+            s.connect(sockaddr)  # no packet is sent: this only picks the route
+            address = s.getsockname()[0]
+    except OSError:
+        return "tcp/0.0.0.0:0"
+    return f"tcp/[{address}]:0" if ":" in address else f"tcp/{address}:0"
+
+
+def _locators(endpoint: str) -> set[str]:
+    """The destinations a link to ``endpoint`` may show (its host name resolved)."""
+    protocol = endpoint.partition("/")[0]
+    found = {re.split(r"[?#]", endpoint, maxsplit=1)[0]}
+    host_port = _host_port(endpoint)
+    if host_port is not None:
+        try:
+            for *_, sockaddr in socket.getaddrinfo(*host_port, type=socket.SOCK_STREAM):
+                ip = sockaddr[0]
+                found.add(f"{protocol}/[{ip}]:{host_port[1]}" if ":" in ip else f"{protocol}/{ip}:{host_port[1]}")
+        except OSError:
+            pass
+    return found
+
+
+def _why_unreachable(endpoint: str) -> str:
+    """What a plain TCP connection to the endpoint says, for the waiting message."""
+    host_port = _host_port(endpoint)
+    if host_port is None or not endpoint.startswith("tcp/"):
+        return "no answer"
+    try:
+        with socket.create_connection(host_port, timeout=3.0):
+            return "something answers there, but no Zenoh session has opened"
+    except OSError as error:
+        return (error.strerror or str(error) or type(error).__name__).lower()
+
+
+@contextlib.contextmanager
+def watch_connections(
+    session: zenoh.Session, connect: Sequence[str], logger: logging.Logger, first_s: float = 2.0, every_s: float = 10.0
+) -> Iterator[None]:
+    """Log whether each connect endpoint is reached, from a background thread.
+
+    Zenoh keeps retrying an endpoint that does not answer, silently; this says so after
+    ``first_s`` and every ``every_s`` after that (with the reason a plain TCP connection gives),
+    says when the connection opens, and when it is lost.
+    """
+    if not connect:
+        yield
+        return
+    done = threading.Event()
+
+    def watch() -> None:
+        wanted = {endpoint: _locators(endpoint) for endpoint in connect}
+        reached = dict.fromkeys(connect, False)
+        started = time.monotonic()
+        next_warning = started + first_s
+        while not done.wait(0.25):
+            try:
+                destinations = {str(link.dst) for link in session.info.links()}
+            except Exception:  # the session is closing
+                return
+            now = time.monotonic()
+            warn = now >= next_warning
+            for endpoint, locators in wanted.items():
+                up = bool(destinations & locators)
+                if up and not reached[endpoint]:
+                    logger.info("connected to %s", endpoint)
+                elif reached[endpoint] and not up:
+                    logger.warning("lost the connection to %s; trying to reconnect", endpoint)
+                    next_warning = now + every_s
+                elif not up and warn:
+                    logger.warning("cannot reach %s yet (%s, after %.0f s); still trying, Ctrl-C stops",
+                                   endpoint, _why_unreachable(endpoint), now - started)
+                reached[endpoint] = up
+            if warn:
+                next_warning = now + every_s
+
+    thread = threading.Thread(target=watch, name="margsuit-connections", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(timeout=5.0)
 
 
 def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (LOOPBACK_ANY_PORT,)) -> zenoh.Config:

@@ -319,23 +319,26 @@ class Worker:
 
 def run_worker(connect: list[str], listen: list[str], filter_name: str, stop, worker_id: str | None = None) -> None:
     """Open a session, run a worker until ``stop`` (a threading or multiprocessing Event) is set."""
-    with bus.open_session(connect=connect, listen=listen) as session:
+    with bus.open_session(connect=connect, listen=listen) as session, bus.watch_connections(session, connect, log):
         Worker(session, filter_name, worker_id).run(stop)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint of the session to join, e.g. tcp/192.168.1.10:7447")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint to listen on (default: loopback, any port)")
+                        help="endpoint to listen on (default: the interface that reaches --connect, any port); "
+                             "without --connect, wait there for `margsuit run --connect`")
     parser.add_argument("--filter", default="marins", help=f"filter to run (default marins)")
     parser.add_argument("--id", default=None, help="worker id (default: host-pid-random)")
 
 
 def main(args: argparse.Namespace) -> int:
+    if not args.connect and not args.listen:
+        raise UserError("give --connect ENDPOINT (the run to join) or --listen ENDPOINT (for `run --connect`)")
     stop = threading.Event()
     try:
-        run_worker(args.connect, args.listen or [bus.LOOPBACK_ANY_PORT], args.filter, stop, args.id)
+        run_worker(args.connect, args.listen or [bus.listen_towards(args.connect)], args.filter, stop, args.id)
     except KeyboardInterrupt:
         stop.set()
     return 0
