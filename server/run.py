@@ -155,7 +155,8 @@ def _announce(session, name: str, ready):
     return token
 
 
-def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, mapping, wait_for: list[str], stop, ready) -> None:
+def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, mapping, wait_for: list[str], stop, ready,
+                 estimators_timeout_s: float | None = 10.0) -> None:
     from margsuit.server.acquisition import default_mapping, parse_mapping, parse_source_spec, run_acquisition
 
     parsed = parse_source_spec(spec)
@@ -164,7 +165,8 @@ def source_stage(connect, listen, spec: str, suits, rate_hz, seed, speed, loop, 
         _wait_for_tokens(session, wait_for, stop, timeout_s=15.0)
         if parsed.kind != "replay":
             segments = list((mapping if parsed.kind == "serial" and mapping else default_mapping()).values())
-            _wait_for_estimators(session, suits, segments, stop, timeout_s=10.0)
+            endpoint = connect[0].replace("0.0.0.0", "<this machine's address>")
+            _wait_for_estimators(session, suits, segments, stop, timeout_s=estimators_timeout_s, endpoint=endpoint)
         token = _announce(session, "source", ready)
         try:
             if parsed.kind == "replay":
@@ -210,28 +212,52 @@ def recorder_stage(connect, listen, path, metadata, stop, ready) -> None:
         token.undeclare()
 
 
-def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, timeout_s: float) -> None:
-    """Announce the expected sensors and wait until a worker subscribes to each of them.
+def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, timeout_s: float | None,
+                         endpoint: str = DEFAULT_LISTEN) -> None:
+    """Announce the expected sensors and wait until workers report running each of them.
 
     Workers learn the sensors from status messages and subscribe then; without this wait the
-    first samples of a session would reach the recorder but not the filters.
+    first samples of a session would reach the recorder but not the filters. A matching
+    subscriber alone does not show it: the recorder's ``margsuit/**`` matches every key. So this
+    waits for the workers' own status (their segments) and for their subscriptions to reach us.
+    ``timeout_s=None`` (``--workers 0``): wait for remote workers as long as it takes, saying so.
     """
     from margsuit.server.messages import SensorHealth, Status
 
+    expected = {f"{suit}/{name}" for suit in suits for name in segments}
+    running: dict[str, set[str]] = {}  # worker -> the segments its last status names
+
+    def on_status(sample) -> None:
+        try:
+            status = messages.decode(Status, sample.payload.to_bytes())
+        except Exception:
+            return
+        for health in status.workers:
+            running[health.worker] = set(health.segments)
+
+    status_sub = session.declare_subscriber("margsuit/*/status", on_status)
     status_publishers = {suit: bus.publisher(session, bus.status_key(suit)) for suit in suits}
     probes = [bus.publisher(session, bus.imu_key(suit, name)) for suit in suits for name in segments]
-    deadline = time.monotonic() + timeout_s
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    next_message = time.monotonic() + 2.0
     try:
-        while not stop.is_set() and time.monotonic() < deadline:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             for suit, publisher in status_publishers.items():
                 sensors = [SensorHealth(segment=name, sensor=i, rate_hz=0.0, received=0, dropped=0) for i, name in enumerate(segments)]
                 publisher.put(messages.encode(Status(t_ns=time.time_ns(), seq=0, source="starting", sensors=sensors)))
-            if all(probe.matching_status.matching for probe in probes):
+            covered = expected & set().union(*list(running.values()))
+            if covered == expected and all(probe.matching_status.matching for probe in probes):
                 return
+            if deadline is None and time.monotonic() >= next_message:
+                log.info("waiting for estimator workers (%d of %d sensors covered, %d workers): start "
+                         "`margsuit worker --connect %s` on this or another machine", len(covered), len(expected),
+                         len(running), endpoint)
+                next_message = time.monotonic() + 5.0
             time.sleep(0.05)
         if not stop.is_set():
             log.warning("started before every sensor had an estimator")
     finally:
+        status_sub.undeclare()
         for publisher in (*probes, *status_publishers.values()):
             publisher.undeclare()
 
@@ -300,6 +326,7 @@ class Pipeline:
         self._spawn(
             "source", source_stage, self.stop_source, connect=connect, listen=listen, spec=c.source, suits=c.suit_ids,
             rate_hz=c.rate_hz, seed=c.seed, speed=c.speed, loop=c.loop, mapping=c.mapping, wait_for=waiting,
+            estimators_timeout_s=10.0 if workers else None,
         )
 
     def worker_pids(self) -> dict[str, int]:
@@ -364,8 +391,8 @@ def validate(config: RunConfig) -> None:
         _check_readable(spec.path)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
-    if config.workers < 1:
-        raise UserError(f"--workers must be at least 1 (got {config.workers})")
+    if config.workers < 0:
+        raise UserError(f"--workers must be 0 (remote workers only) or more (got {config.workers})")
     if not config.rate_hz > 0:
         raise UserError(f"--rate must be positive (got {config.rate_hz})")
     if config.duration_s is not None and config.duration_s <= 0:
@@ -421,7 +448,8 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
     validate(config)
     stop = threading.Event()
     previous_term = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with bus.open_session(connect=config.connect, listen=[config.listen]) as session:
+    with bus.open_session(connect=config.connect, listen=[config.listen]) as session, \
+            bus.watch_connections(session, config.connect, log):
         pipeline = Pipeline(config, config.listen, verbose)
         viewer = None
         try:
@@ -470,7 +498,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", default="sim", help="sim | serial:PORT[@BAUD] | replay:FILE.mcap (default sim)")
     parser.add_argument("--suits", type=int, default=1, help="simulated suits (default 1)")
     parser.add_argument("--rate", type=float, default=100.0, help="sample rate per sensor, Hz (default 100)")
-    parser.add_argument("--workers", type=int, default=2, help="estimator worker processes (default 2)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="estimator worker processes (default 2; 0: only workers that join with `margsuit worker --connect`)")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every stream to this MCAP file")
     parser.add_argument("--headless", action="store_true", help="no browser viewer")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

@@ -165,7 +165,7 @@ def test_ctrl_c_stops_cleanly_and_finishes_the_file(tmp_path, endpoint):
         (["--source", "replay:/nonexistent/file.mcap"], "/nonexistent/file.mcap"),
         (["--record", "/nonexistent/folder/x.mcap"], "/nonexistent/folder"),
         (["--connect", "nowhere"], "endpoint"),
-        (["--workers", "0"], "--workers"),
+        (["--workers", "-1"], "--workers"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_2(run_cli, args, message, endpoint):
