@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from margsuit.estimator import FILTER_NAMES, make_bank
-from margsuit.server import bus, messages
+from margsuit.server import bus, messages, scheduling
 from margsuit.errors import UserError
 from margsuit.server.messages import ImuSample, Orientation, Status, WorkerHealth
 from margsuit.server.pool import assign
@@ -331,11 +331,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "without --connect, wait there for `margsuit run --connect`")
     parser.add_argument("--filter", default="marins", help=f"filter to run (default marins)")
     parser.add_argument("--id", default=None, help="worker id (default: host-pid-random)")
+    parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
+                        help="scheduling: auto (real-time when the OS permits), realtime, normal (default auto)")
 
 
 def main(args: argparse.Namespace) -> int:
     if not args.connect and not args.listen:
         raise UserError("give --connect ENDPOINT (the run to join) or --listen ENDPOINT (for `run --connect`)")
+    policy = scheduling.apply(scheduling.resolve(args.priority))  # before the session's threads start
+    log.info("worker at %s scheduling", policy)
     stop = threading.Event()
     try:
         run_worker(args.connect, args.listen or [bus.listen_towards(args.connect)], args.filter, stop, args.id)
