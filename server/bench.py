@@ -176,18 +176,17 @@ def main(args: argparse.Namespace) -> int:
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
 
-    print("latency, 1 suit at 200 Hz: sample published (its slot time) -> pose received by the bench; -> pose published:")
+    print("latency, 1 suit at 200 Hz, from a sample's publication (its slot time, when the simulator publishes it;")
+    print("a source that wakes late counts against the pipeline) to the pose: at the bench | published, ms:")
     for policy in policies:
         config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy)
         probe = _measure(config, args.duration)
         p50, p99, pmax = _percentiles(probe.pose_latency)
-        lost_orientation, lost_ticks = _losses(probe, config)
-        print(f"  {policy:8s} stages: p50 {p50:.2f} ms ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ms ({p99 / b99:.1f}x bus)  "
-              f"max {pmax:.2f} ms  lost: {lost_orientation} samples, {lost_ticks} poses ({len(probe.pose_latency)} poses)"
-              f"   [target p99 <= 10 ms, zero loss]")
         s50, s99, smax = _percentiles(probe.pose_lag)
-        print(f"  {'':8s} -> pose published (the bench's subscriber not in the path): p50 {s50:.2f} ms  "
-              f"p99 {s99:.2f} ms  max {smax:.2f} ms")
+        lost_orientation, lost_ticks = _losses(probe, config)
+        print(f"  {policy:8s} stages: p50 {p50:.2f} ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ({p99 / b99:.1f}x bus)  max {pmax:.2f}"
+              f" | p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples, {lost_ticks} poses"
+              f"   [target p99 <= 10 ms, zero loss]")
 
     capacity = 0
     print(f"capacity, 15 sensors x 100 Hz per suit, {default} stage scheduling (the default):")
