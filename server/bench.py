@@ -161,6 +161,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suits", type=int, nargs="*", default=[1, 2, 4, 6, 8, 10, 12],
                         help="suit counts to try for the capacity (default 1 2 4 6 8 10 12)")
     parser.add_argument("--workers", type=int, default=2, help="estimator workers (default 2)")
+    parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
+                        help="stage scheduling of the capacity runs (default auto, as `margsuit run`)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -168,7 +170,7 @@ def main(args: argparse.Namespace) -> int:
     # permitted (its delays are then not counted as the pipeline's); the stages it starts
     # begin at normal scheduling and take the policy of their run.
     probe = scheduling.apply(scheduling.resolve("auto"), reset_on_fork=True)
-    default = scheduling.resolve("auto")
+    default = scheduling.resolve(args.priority)
     policies = ["normal", "realtime"] if default == "realtime" else ["normal"]
     print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run; "
           f"bench subscriber at {probe} scheduling; default stage scheduling here: {default}")
@@ -189,10 +191,11 @@ def main(args: argparse.Namespace) -> int:
               f"   [target p99 <= 10 ms, zero loss]")
 
     capacity = 0
-    print(f"capacity, 15 sensors x 100 Hz per suit, {default} stage scheduling (the default):")
+    print(f"capacity, 15 sensors x 100 Hz per suit, {default} stage scheduling:")
     print("  suits  samples/s  lost samples  lost poses  lag p50 ms  lag p99 ms  real time")
     for suits in args.suits:
-        config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None)
+        config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None,
+                           priority=default)
         probe = _measure(config, args.duration)
         lost_orientation, lost_ticks = _losses(probe, config)
         lag50, lag99, _ = _percentiles(probe.pose_lag)

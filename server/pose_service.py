@@ -19,6 +19,7 @@ the start of a session (``run --calibrate``) or on a ``calibrate`` command from 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -155,7 +156,9 @@ class PoseService:
             return
         with self.lock:
             suit = self._suit(suit_name)
-            self._ingest(suit, index, message)
+            emitted = self._ingest(suit, index, message)
+        if emitted:
+            os.sched_yield()  # under real-time scheduling: let the stages that feed us run (server/worker.py)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         suit_name = str(sample.key_expr).split("/")[1]
@@ -182,7 +185,8 @@ class PoseService:
 
     # ---- assembly (under self.lock) ----
 
-    def _ingest(self, suit: _Suit, index: int, message: Orientation) -> None:
+    def _ingest(self, suit: _Suit, index: int, message: Orientation) -> bool:
+        """Take in one orientation; True when it completed its tick and a pose was published."""
         now = time.monotonic()
         suit.q_E_S[index] = message.q
         if now - suit.last_seen[index] >= ACTIVE_S:
@@ -193,11 +197,13 @@ class PoseService:
         if suit.first_t_ns is None:
             suit.first_t_ns = message.t_ns
         if message.t_ns <= suit.last_pose_t_ns:
-            return  # a late sample of a tick already shown: its orientation is kept for the next pose
+            return False  # a late sample of a tick already shown: its orientation is kept for the next pose
         first_seen, reported = suit.pending.setdefault(message.t_ns, (now, set()))
         reported.add(index)
         if len(reported) >= suit.active:
             self._emit(suit, message.t_ns)
+            return True
+        return False
 
     def _emit(self, suit: _Suit, t_ns: int) -> None:
         for pending_t in [t for t in suit.pending if t <= t_ns]:

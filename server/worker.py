@@ -306,6 +306,9 @@ class Worker:
                     started = time.perf_counter()
                     self.process(batch)
                     self.counters.busy_s += time.perf_counter() - started
+                    # Under real-time scheduling a thread that always has work would keep its core
+                    # for a whole 100 ms round-robin slice; hand it to the stages downstream.
+                    os.sched_yield()
         finally:
             self.stopping = True
             for key in list(self.segments):
