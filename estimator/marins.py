@@ -32,12 +32,13 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.linalg import _umath_linalg
 
 from margsuit.estimator import quaternion_fit as fit
 from margsuit.estimator import smallmatrix as sm
 
 STATE_SIZE = 7
-CHUNK = 512  # filters per inner step: the temporaries stay in cache; results are per filter
+CHUNK = 768  # filters per inner step: the temporaries stay in cache; results are per filter
 LARGE_DEVIATION = 10.0  # rad, measurement deviation of an unusable direction (no information)
 
 
@@ -113,14 +114,16 @@ REAL_SENSOR_PARAMS = MarinsParams(
 class MarinsState:
     """Everything that changes, per filter (leading axis n). Read and set for checkpoints."""
 
+    # the packed row follows this order: q_E_S and q_I_S side by side (one product for both), the
+    # two low-passes side by side (one low-pass step for both)
     x: np.ndarray  # (n, 7) [rate (rad/s), q_E_S wxyz]
+    gyroscope_orientation: np.ndarray  # (n, 4) q_I_S, the bias-corrected gyro alone integrated
     covariance: np.ndarray  # (n, 7, 7)
     initialised: np.ndarray  # (n,) bool
     skipped_time: np.ndarray  # (n,) s since the last sample used (NaN samples in between)
     gyroscope_bias: np.ndarray  # (n, 3) rad/s
     gyroscope_lowpass: np.ndarray  # (n, 3) rad/s
     accelerometer_lowpass: np.ndarray  # (n, 3) m/s^2
-    gyroscope_orientation: np.ndarray  # (n, 4) q_I_S, the bias-corrected gyro alone integrated
     accelerometer_inertial_lowpass: np.ndarray  # (n, 3) m/s^2, specific force in frame I, low-passed
     rest_duration: np.ndarray  # (n,) s
     magnetic_dip: np.ndarray  # (n,) rad
@@ -182,6 +185,7 @@ def _packed_layout():
 
 
 PACKED_LAYOUT, PACKED_SIZE = _packed_layout()
+PACKED_COLUMNS = {name: begin for name, _, begin, _ in PACKED_LAYOUT}  # first column of each field
 
 
 # --- quaternion algebra as constant tensors: each built from its formula on basis vectors ---------
@@ -239,6 +243,8 @@ ROTATION = sm.bilinear_tensor(lambda p, q: np.stack([_rotation_bilinear(p, q, e[
 ROTATION_VERTICAL_ROW = np.ascontiguousarray(ROTATION[:, 6:9])  # the third row of M(q): earth up
 # d(M(q) y)/dq as a bilinear form of (q, y): (12, 12) -> (3, 4)
 ROTATION_JACOBIAN = sm.bilinear_tensor(lambda q, y: fit.rotation_jacobian(q, y), 4, 3)
+# the same with a zero fifth column per row: [J, 0] (12, 15), room for the residual
+ROTATION_JACOBIAN_AND_ZERO = np.concatenate([ROTATION_JACOBIAN.reshape(12, 3, 4), np.zeros((12, 3, 1))], axis=2).reshape(12, 15)
 
 
 def _transition(u):
@@ -259,15 +265,18 @@ def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def _exp_half(rotation: np.ndarray) -> np.ndarray:
-    """exp([0, rotation / 2]) for rotation vectors (k, 3), rad."""
-    angle = sm.rows_norm(rotation)
+    """exp([0, rotation / 2]) for rotation vectors (..., 3), rad: (..., 4)."""
+    angle = np.sqrt(np.vecdot(rotation, rotation))
     half = 0.5 * angle
     small = angle < 1e-9
-    if np.logical_or.reduce(small):
+    if np.logical_or.reduce(small, axis=None):
         scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     else:
         scale = np.sin(half) / angle
-    return np.concatenate([np.cos(half)[:, None], scale[:, None] * rotation], axis=1)
+    increment = np.empty(rotation.shape[:-1] + (4,))
+    increment[..., 0] = np.cos(half)  # computed contiguous: the same kernel whatever the layout
+    np.multiply(scale[..., None], rotation, out=increment[..., 1:])
+    return increment
 
 
 # --- the filter ---------------------------------------------------------------------------------
@@ -275,25 +284,68 @@ def _exp_half(rotation: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MarinsCoefficients:
-    """Derived once from the params: exp(-dt / tau) = exp(dt * c) with c = -1 / tau (1/s)."""
+    """Derived once from the params. Every first-order process is 1 - e^(dt c), c in 1/s."""
 
-    rate_decay: float  # 1/s, rate_time_constant
-    acceleration_lowpass: float  # 1/s, acceleration_lowpass_time (0 when off)
-    rest_filter: float  # 1/s, rest_filter_time
-    bias: float  # 1/s, bias_time
+    rates: np.ndarray  # (5,) c of: rate decay -1/tau, its square -2/tau, acceleration low-pass, rest filter, bias average
     gyroscope_noise: np.ndarray  # (7, 7), R's gyroscope block, zero elsewhere
+    isotropic_noise: np.ndarray  # (7, 7), R of the paper: gyroscope block and quaternion_noise^2 I
+    rest_limits: np.ndarray  # (3,) squared: gyro and accelerometer deviation from their low-pass, gyro low-pass
+    walk: tuple[float, float]  # orientation walk variance = dt (a + b Q_omega dt), (a, b)
 
     @classmethod
     def of(cls, p: MarinsParams) -> "MarinsCoefficients":
         gyroscope_noise = np.zeros((STATE_SIZE, STATE_SIZE))
         gyroscope_noise[:3, :3] = p.gyroscope_noise**2 * np.eye(3)
+        isotropic_noise = gyroscope_noise.copy()
+        isotropic_noise[3:, 3:] = p.quaternion_noise**2 * np.eye(4)
+        lowpass = -1.0 / p.acceleration_lowpass_time if p.acceleration_lowpass_time > 0.0 else 0.0
         return cls(
-            rate_decay=-1.0 / p.rate_time_constant,
-            acceleration_lowpass=-1.0 / p.acceleration_lowpass_time if p.acceleration_lowpass_time > 0.0 else 0.0,
-            rest_filter=-1.0 / p.rest_filter_time,
-            bias=-1.0 / p.bias_time,
+            rates=np.array([-1.0 / p.rate_time_constant, -2.0 / p.rate_time_constant, lowpass, -1.0 / p.rest_filter_time, -1.0 / p.bias_time]),
             gyroscope_noise=gyroscope_noise,
+            isotropic_noise=isotropic_noise,
+            rest_limits=np.square([p.rest_gyroscope_threshold, p.rest_accelerometer_threshold, p.bias_limit]),
+            # 1/4 sigma^2 dt, plus the rate noise of the interval integrated, 1/4 Q_omega dt^2 / 3
+            walk=(0.25 * p.orientation_walk**2, 0.25 / 3.0 if p.rate_noise_in_orientation else 0.0),
         )
+
+
+class _Views:
+    """The fields of a packed (k, PACKED_SIZE) block as views, and the pairs stepped together."""
+
+    def __init__(self, part: np.ndarray, initialised: np.ndarray) -> None:
+        self.state = MarinsState.views(part, initialised)
+        self.rate = part[:, 0:3]
+        self.q = part[:, 3:7]
+        self.quaternions = part[:, 3:11].reshape(-1, 2, 4)  # [q_E_S, q_I_S]
+        begin = PACKED_COLUMNS["gyroscope_lowpass"]
+        self.lowpasses = part[:, begin : begin + 6].reshape(-1, 2, 3)  # [gyroscope, accelerometer]
+
+
+class _Scratch:
+    """Buffers for calls of k filters: written and read within one step, nothing kept in them."""
+
+    def __init__(self, k: int) -> None:
+        self.rotation = np.empty((k, 2, 3))  # rotation vectors: state rate dt, bias-corrected gyro dt
+        self.transition_input = np.empty((k, 9))
+        self.product = np.empty((k, STATE_SIZE, STATE_SIZE))
+        self.deviations = np.empty((k, 3, 3))
+        self.vectors = np.empty((k, 2, 3))  # [accelerometer, magnetometer] in the sensor frame
+        self.vectors_acc, self.vectors_mag = self.vectors[:, 0], self.vectors[:, 1]
+        self.earth = np.zeros((k, 2, 3))  # [gravity, field] in the earth frame (ENU, magnetic north)
+        self.earth[:, 0, 2] = 1.0
+        self.fit_weights = np.ones((k, 2, 1, 1))
+        self.field_deviations = np.empty((k, 2))
+        self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
+        self.coefficients = np.empty((k, 2))
+        # [[P- + R, 0], [(P-)^T; (z - x-)^T, c I]]: its Cholesky factor holds L and [L^-1 P-, L^-1 (z - x-)]^T
+        self.augmented = np.zeros((k, AUGMENTED_SIZE, AUGMENTED_SIZE))
+        self.augmented_flat = self.augmented.reshape(k, -1)
+        self.augmented_flat[:, AUGMENTED_PAD] = AUGMENTED_PAD_VARIANCE
+        self.noisy = self.augmented[:, :STATE_SIZE, :STATE_SIZE]  # P- + R
+        self.predicted_covariance = self.augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE]  # P- (symmetric)
+        self.innovation = self.augmented[:, 2 * STATE_SIZE, :STATE_SIZE]  # z - x-
+        self.factor = np.empty((k, AUGMENTED_SIZE, AUGMENTED_SIZE))
+        self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
 
 
 class MarinsBank:
@@ -310,8 +362,10 @@ class MarinsBank:
         empty = MarinsState.empty(n, params)
         self._packed = empty.pack()
         self._initialised = empty.initialised
-        self._workspaces: dict[int, tuple[np.ndarray, MarinsState]] = {}
+        self._workspaces: dict[int, tuple[np.ndarray, _Views, _Scratch]] = {}
         self._coefficients = MarinsCoefficients.of(params)
+        # |strength / reference - 1|, |dip - reference| beyond which the field is disturbed (inf: never)
+        self._field_tolerances = np.array([t if t > 0.0 else np.inf for t in (params.magnetic_norm_tolerance, params.magnetic_dip_tolerance)])
 
     # public API ---------------------------------------------------------------------------------
 
@@ -324,26 +378,35 @@ class MarinsBank:
         """One sample for each filter in ``idx`` (unique). Returns q (k, 4), rate (k, 3), cov_trace (k,)."""
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         k = idx.shape[0]
-        gyr = np.asarray(gyr, dtype=float).reshape(k, 3)
-        acc = np.asarray(acc, dtype=float).reshape(k, 3)
-        mag = np.full((k, 3), np.nan) if mag is None else np.asarray(mag, dtype=float).reshape(k, 3)
+        part, views, scratch, inputs = self._workspace(k)
+        inputs[:, 0] = np.asarray(gyr, dtype=float).reshape(k, 3)
+        inputs[:, 1] = np.asarray(acc, dtype=float).reshape(k, 3)
+        if mag is None:
+            inputs[:, 2] = np.nan
+        else:
+            inputs[:, 2] = np.asarray(mag, dtype=float).reshape(k, 3)
         dt = np.asarray(dt, dtype=float)
-        dt = np.where((dt > 0.0) & (dt < np.inf), dt, 0.0)  # NaN, inf and negative intervals count 0
         if dt.shape != (k,):
             dt = np.full(k, dt)
-        mag_valid = np.zeros(k, dtype=bool) | mag_valid
-
-        acc_norm = sm.rows_norm(acc)
-        mag_norm = sm.rows_norm(mag)  # NaN or inf where a component is
-        usable = np.logical_and.reduce(np.isfinite(gyr), axis=1) & (acc_norm > 1e-9) & (acc_norm < np.inf)
-        mag_usable = mag_valid & (mag_norm > 1e-9) & (mag_norm < np.inf)
+        dt = np.fmax(dt, 0.0)  # NaN, inf and negative intervals count 0
+        if k and np.maximum.reduce(dt) == np.inf:
+            dt = np.where(dt < np.inf, dt, 0.0)
+        # usable: finite gyro, a finite non-zero accelerometer (magnetometer: flagged valid too)
+        squares = np.vecdot(inputs, inputs)  # |gyr|^2, |acc|^2, |mag|^2, NaN or inf where a component is
+        fine = np.isfinite(squares) & (squares > USABLE_SQUARES)
+        usable = fine[:, 0] & fine[:, 1]
+        mag_usable = fine[:, 2] & mag_valid
         started = self._initialised[idx]
 
         if np.logical_and.reduce(usable & started):  # the steady state: every filter tracking
             if k <= CHUNK:
-                return self._track(idx, gyr, acc, mag, dt, mag_usable)
-            chunks = [slice(begin, begin + CHUNK) for begin in range(0, k, CHUNK)]
-            outputs = [self._track(idx[c], gyr[c], acc[c], mag[c], dt[c], mag_usable[c]) for c in chunks]
+                return self._track(idx, part, views, scratch, inputs, dt, mag_usable)
+            outputs = []
+            for begin in range(0, k, CHUNK):
+                c = slice(begin, begin + CHUNK)
+                chunk = self._workspace(idx[c].shape[0])
+                chunk[3][:] = inputs[c]
+                outputs.append(self._track(idx[c], *chunk, dt[c], mag_usable[c]))
             return tuple(np.concatenate(column) for column in zip(*outputs))
 
         q_out = np.full((k, 4), np.nan)
@@ -351,43 +414,41 @@ class MarinsBank:
         trace_out = np.full(k, np.nan)
         # NaN samples: no output, the time counts toward the next sample's interval
         skipped = ~usable & started
-        skipped_column = PACKED_LAYOUT[[name for name, *_ in PACKED_LAYOUT].index("skipped_time")][2]
-        self._packed[idx[skipped], skipped_column] += dt[skipped]
+        self._packed[idx[skipped], PACKED_COLUMNS["skipped_time"]] += dt[skipped]
         for rows, step in ((usable & ~started, self._initialise), (usable & started, self._step)):
             selected = np.flatnonzero(rows)
             for begin in range(0, selected.size, CHUNK):
                 where = selected[begin : begin + CHUNK]
-                self._step_rows(step, idx, where, gyr, acc, mag, dt, mag_usable, q_out, rate_out, trace_out)
+                self._step_rows(step, idx, where, inputs, dt, mag_usable, q_out, rate_out, trace_out)
         return q_out, rate_out, trace_out
 
-    def _track(self, idx, gyr, acc, mag, dt, mag_usable):
+    def _track(self, idx, part, views, scratch, inputs, dt, mag_usable):
         """The steady state for up to CHUNK filters: one take, the step in a reused workspace, one put."""
-        k = idx.shape[0]
-        part, views = self._workspace(k)
-        np.take(self._packed, idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
-        self._step(views, gyr, acc, mag, dt, mag_usable)
+        self._packed.take(idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
+        self._step(views, scratch, inputs, dt, mag_usable)
         self._packed[idx] = part
-        return part[:, 3:7].copy(), part[:, 0:3].copy(), sm.rows_dot(part[:, TRACE_COLUMNS], ONES_7[:k])
+        x = part[:, :STATE_SIZE].copy()
+        return x[:, 3:], x[:, :3], np.vecdot(part[:, TRACE_COLUMNS], ONES_7)
 
-    def _step_rows(self, step, idx, where, gyr, acc, mag, dt, mag_usable, q_out, rate_out, trace_out):
+    def _step_rows(self, step, idx, where, inputs, dt, mag_usable, q_out, rate_out, trace_out):
         """``step`` (initialise or step) on rows ``where`` of the call, outputs written in place."""
         filters = idx[where]
         part = self._packed[filters]
         initialised = self._initialised[filters]
-        step(MarinsState.views(part, initialised), gyr[where], acc[where], mag[where], dt[where], mag_usable[where])
+        step(_Views(part, initialised), self._workspace(where.size)[2], inputs[where], dt[where], mag_usable[where])
         self._packed[filters] = part
         self._initialised[filters] = initialised
         q_out[where] = part[:, 3:7]
         rate_out[where] = part[:, 0:3]
-        trace_out[where] = sm.rows_dot(part[:, TRACE_COLUMNS], ONES_7[: where.size])
+        trace_out[where] = np.vecdot(part[:, TRACE_COLUMNS], ONES_7)
 
-    def _workspace(self, k: int) -> tuple[np.ndarray, MarinsState]:
-        """A packed (k, PACKED_SIZE) buffer reused by calls of k filters, and its field views."""
+    def _workspace(self, k: int) -> tuple[np.ndarray, _Views, _Scratch, np.ndarray]:
+        """Buffers reused by calls of k filters: packed rows, their views, scratch, inputs (k, 3, 3)."""
         if k not in self._workspaces:
             if len(self._workspaces) > 64:
                 self._workspaces.clear()
             part = np.empty((k, PACKED_SIZE))
-            self._workspaces[k] = part, MarinsState.views(part, np.ones(k, dtype=bool))
+            self._workspaces[k] = part, _Views(part, np.ones(k, dtype=bool)), _Scratch(k), np.empty((k, 3, 3))
         return self._workspaces[k]
 
     def reset(self, idx) -> None:
@@ -408,18 +469,22 @@ class MarinsBank:
 
     # steps: each writes its filters' state in place --------------------------------------------
 
-    def _initialise(self, s: MarinsState, gyr, acc, mag, dt, mag_usable) -> None:
+    def _initialise(self, v: _Views, w: _Scratch, inputs, dt, mag_usable) -> None:
         """First sample: the quaternion fit of that sample (eqs. 20-23) from a closed-form start."""
         p = self.params
-        up = acc / sm.norm3(acc)[:, None]
-        mag_unit = mag / sm.norm3(mag)[:, None]
+        s = v.state
+        gyr, acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
+        norms = sm.rows_norm(inputs[:, 1:])
+        body = inputs[:, 1:] / np.where(np.isfinite(norms) & (norms > 0.0), norms, 1.0)[:, :, None]
+        body[:, 1] = np.where(mag_usable[:, None], body[:, 1], 0.0)
         if p.estimate_magnetic_reference:
-            dip = np.arcsin(np.clip(-sm.dot3(up, mag_unit), -1.0, 1.0))
+            dip = np.arcsin(np.clip(-sm.rows_dot(body[:, 0], body[:, 1]), -1.0, 1.0))
             s.magnetic_dip[:] = np.where(mag_usable, dip, s.magnetic_dip)
-            s.magnetic_norm[:] = np.where(mag_usable, sm.norm3(mag), s.magnetic_norm)
+            s.magnetic_norm[:] = np.where(mag_usable, norms[:, 1], s.magnetic_norm)
             s.magnetic_reference_age[:] = np.where(mag_usable, 0.0, s.magnetic_reference_age)
         start = fit.coarse_quaternion(acc, np.where(mag_usable[:, None], mag, np.nan))
-        q = self._fit(start, up, mag_unit, s.magnetic_dip, np.where(mag_usable, p.magnetometer_weight, 0.0), p.initial_fit_iterations)
+        earth = self._earth(w, s.magnetic_dip)
+        q = self._fit(w, start, body, earth, mag_usable * p.magnetometer_weight, p.initial_fit_iterations)
         s.x[:, :3] = gyr - s.gyroscope_bias
         s.x[:, 3:] = q
         s.covariance[:] = np.diag(np.r_[np.full(3, p.initial_rate_deviation**2), np.full(4, p.initial_quaternion_deviation**2)])
@@ -431,18 +496,19 @@ class MarinsBank:
         s.accelerometer_inertial_lowpass[:] = sm.mat_vec(rotation_matrix(q), acc)
         s.rest_duration[:] = 0.0
 
-    def _fit(self, start, up, mag_unit, dip, mag_weight, iterations, start_is_unit=False):
-        """Gauss-Newton or Newton fit of [gravity, field] from ``start`` (eqs. 20-26)."""
-        k = start.shape[0]
-        # [gravity, field] in the body (measured) and the earth frame (ENU, magnetic north)
-        body = np.empty((k, 2, 3))
-        body[:, 0] = up
-        body[:, 1] = np.where(mag_weight[:, None] > 0, mag_unit, 0.0)
-        earth = np.empty((k, 2, 3))
-        earth[:, 0] = fit.GRAVITY_EARTH
-        earth[:, 1, 0] = 0.0
-        earth[:, 1, 1] = np.cos(dip)
+    @staticmethod
+    def _earth(w: _Scratch, dip) -> np.ndarray:
+        """[gravity, field] in the earth frame: up, and [0, cos dip, -sin dip] (k, 2, 3)."""
+        earth = w.earth
+        earth[:, 1, 1] = np.cos(dip)  # computed contiguous, then stored
         earth[:, 1, 2] = -np.sin(dip)
+        return earth
+
+    def _fit(self, w: _Scratch | None, start, body, earth, mag_weight, iterations, start_is_unit=False):
+        """Gauss-Newton (eqs. 20-23) or Newton (eqs. 24-26) fit of the unit vectors ``body``
+        (k, 2, 3) [gravity, field] onto ``earth`` from ``start``; the field weighs ``mag_weight``.
+        ``w``: scratch of this k (or None)."""
+        k = start.shape[0]
         q = start if start_is_unit else sm.unit_rows(start)
         if self.params.fit_method == "newton":
             weights = np.ones((k, 2))
@@ -450,188 +516,262 @@ class MarinsBank:
             for _ in range(iterations):
                 q = fit.newton_step(q, body, earth, weights)
             return sm.unit_rows(q)
-        # J_m = d(M(q) y_m)/dq (eq. 22) for both vectors at once, (k, 6, 4); W = diag(w_m, x3)
-        weights_per_row = np.ones((k, 6, 1))
-        weights_per_row[:, 3:, 0] = mag_weight[:, None]
+        weights = np.ones((k, 2, 1, 1)) if w is None else w.fit_weights  # W = diag(1 x3, mag_weight x3)
+        weights[:, 1, 0, 0] = mag_weight
         earth_rows = earth.reshape(k, 6)
-        for _ in range(iterations):
-            jacobian = sm.bilinear(np.repeat(q, 2, axis=0), body.reshape(2 * k, 3), ROTATION_JACOBIAN).reshape(k, 6, 4)
-            residual = earth_rows - 0.5 * sm.mat_vec(jacobian, q)  # eps = y_E - M(q) y_S, M(q) y = 1/2 J q  (eq. 20)
-            weighted = jacobian * weights_per_row
+        for i in range(iterations):
+            # [J, eps]: J_m = d(M(q) y_m)/dq (eq. 22) for both vectors, one bilinear form of (q, y_m),
+            # and eps = y_E - M(q) y_S (eq. 20), M(q) y = 1/2 J q (homogeneous), (k, 6, 5)
+            stacked = np.matmul((q[:, None, :, None] * body[:, :, None, :]).reshape(k, 2, 12), ROTATION_JACOBIAN_AND_ZERO).reshape(k, 6, 5)
+            jacobian = stacked[:, :, :4]
+            np.subtract(earth_rows, 0.5 * np.vecdot(jacobian, q[:, None, :]), out=stacked[:, :, 4])
+            weighted = (jacobian.reshape(k, 2, 3, 4) * weights).reshape(k, 6, 4).transpose(0, 2, 1)  # J^T W
             # q <- q + (J^T W J + mu I)^-1 (J^T W eps - mu (q - start))  (eq. 23, with a weak prior
             # that keeps heading where it started when there is no field)
-            normal = np.matmul(weighted.transpose(0, 2, 1), jacobian) + GAUSS_NEWTON_PRIOR
-            gradient = sm.mat_vec(np.ascontiguousarray(weighted.transpose(0, 2, 1)), residual) - 1e-6 * (q - start)
-            q = q + np.linalg.solve(normal, gradient[:, :, None])[:, :, 0]
+            normal = np.matmul(weighted, stacked)  # [J^T W J, J^T W eps]
+            normal.reshape(k, 20)[:, 0:20:6] += GAUSS_NEWTON_PRIOR
+            gradient = normal[:, :, 4:]
+            if q is not start:  # the prior's pull is zero on the first step from a unit start
+                gradient -= GAUSS_NEWTON_PRIOR * (q - start)[:, :, None]
+            q = q + _solve(normal[:, :, :4], gradient)[:, :, 0]
         return sm.unit_rows(q)
 
     def _predict(self, s: MarinsState, dt):
-        """x- = f(x), P- = F P F^T + Q (eqs. 9-15, discretised for the measured interval dt)."""
+        """x- = f(x), P- = F P F^T + Q (eqs. 9-15, discretised for the measured interval dt);
+        the cost reference's prediction (FirstApproachBank). MarinsBank._step does the same inline."""
         p = self.params
         k = dt.shape[0]
         rate = s.x[:, :3]
         q = s.x[:, 3:]
-        decay = np.exp(dt * self._coefficients.rate_decay)  # Gauss-Markov: omega_k+1 = e^(-dt/tau) omega_k
+        decay = np.exp(dt * self._coefficients.rates[0])  # Gauss-Markov: omega_k+1 = e^(-dt/tau) omega_k
         if p.exact_integration:
             increment = _exp_half(rate * dt[:, None])
         else:
             increment = np.concatenate([np.ones((k, 1)), 0.5 * dt[:, None] * rate], axis=1)
         q_predicted = sm.unit_rows(multiply(q, increment))  # n+ = n + dt/2 n * omega, normalised
-        # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]] = [[e^(-dt/tau) I, 0], [dt/2 Lv(n), R(increment)]]
         transition = sm.linear(np.concatenate([decay[:, None], (0.5 * dt)[:, None] * q, increment], axis=1), TRANSITION).reshape(k, STATE_SIZE, STATE_SIZE)
-        covariance = np.matmul(np.matmul(transition, s.covariance), np.ascontiguousarray(transition.transpose(0, 2, 1)))  # symmetrised after the update
+        covariance = np.matmul(np.matmul(transition, s.covariance), transition.transpose(0, 2, 1))
         rate_variance = p.rate_deviation**2 * (1.0 - decay * decay)  # discrete Gauss-Markov noise
         covariance.reshape(k, -1)[:, RATE_DIAGONAL] += rate_variance[:, None]
         if p.orientation_walk > 0.0 or p.rate_noise_in_orientation:
-            walk = 0.25 * p.orientation_walk**2 * dt
-            if p.rate_noise_in_orientation:
-                # the rate noise of this interval, integrated: 1/4 Q_omega dt^2 / 3 (matters after a gap)
-                walk = walk + 0.25 * rate_variance * dt * dt / 3.0
-            # random walk of the orientation, tangent to the unit sphere: 1/4 sigma^2 dt (I - q q^T)
-            covariance[:, 3:, 3:] += walk[:, None, None] * (IDENTITY_4 - q_predicted[:, :, None] * q_predicted[:, None, :])
+            walk = dt * (self._coefficients.walk[0] + self._coefficients.walk[1] * rate_variance * dt)
+            covariance[:, 3:, 3:] += walk[:, None, None] * (np.eye(4) - q_predicted[:, :, None] * q_predicted[:, None, :])
         return decay[:, None] * rate, q_predicted, covariance
 
-    def _step(self, s: MarinsState, gyr, acc, mag, dt, mag_usable) -> None:
+    def _step(self, v: _Views, w: _Scratch, inputs, dt, mag_usable) -> None:
+        """One tracking step: prediction (eqs. 9-15), fit (eqs. 20-23), update with H = I."""
         p = self.params
+        c = self._coefficients
+        s = v.state
+        k = dt.shape[0]
+        gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
         dt = dt + s.skipped_time
         s.skipped_time[:] = 0.0
-        rate_predicted, q_predicted, covariance = self._predict(s, dt)
-        k = len(dt)
+        dt_column = dt[:, None]
+        # 1 - e^(dt c) of every first-order process at once: [rate decay, its square, acceleration
+        # low-pass, rest filter, bias average]
+        fading = -np.expm1(dt_column * c.rates)
+        decay = 1.0 - fading[:, 0]  # Gauss-Markov rates: omega_k+1 = e^(-dt/tau) omega_k  (eqs. 9-11)
 
-        if p.gyroscope_bias:
-            self._update_bias(s, gyr, acc, dt)
+        at_rest = self._update_bias(v, w, inputs, dt, fading) if p.gyroscope_bias else None
+        lowpass = p.acceleration_lowpass_time > 0.0
+        if p.gap_time > 0.0:
+            gap = dt > p.gap_time
+            any_gap = np.logical_or.reduce(gap)
+        else:
+            gap, any_gap = None, False
 
-        raw_acc = acc
-        gap = dt > p.gap_time if p.gap_time > 0.0 else np.zeros(k, dtype=bool)
-        any_gap = np.logical_or.reduce(gap)
-        if p.acceleration_lowpass_time > 0.0:
+        # --- prediction: q_E_S and (with the low-pass) the gyro's own q_I_S in one product ---
+        pairs = 2 if lowpass else 1
+        rotation = w.rotation[:, :pairs]
+        np.multiply(v.rate, dt_column, out=rotation[:, 0])
+        corrected = gyr - s.gyroscope_bias  # the rate measurement of the update
+        if lowpass:
+            np.multiply(corrected, dt_column, out=rotation[:, 1])
+        if p.exact_integration:
+            increments = _exp_half(rotation)  # q * exp(omega dt / 2)
+        else:
+            increments = np.empty((k, pairs, 4))  # eq. 15: n + dt/2 n * omega = n * [1, omega dt / 2]
+            increments[:, :, 0] = 1.0
+            np.multiply(rotation, 0.5, out=increments[:, :, 1:])
+        quaternions = v.quaternions[:, :pairs]
+        # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]] = [[e^(-dt/tau) I, 0], [dt/2 Lv(n), R(increment)]]
+        u = w.transition_input
+        u[:, 0] = decay
+        np.multiply(0.5 * dt_column, v.q, out=u[:, 1:5])
+        u[:, 5:] = increments[:, 0]
+        transition = np.matmul(u[:, None, :], TRANSITION).reshape(k, STATE_SIZE, STATE_SIZE)
+        product = np.matmul((quaternions[:, :, :, None] * increments[:, :, None, :]).reshape(k, pairs, 16), HAMILTON)
+        np.divide(product, np.sqrt(np.vecdot(product, product))[:, :, None], out=quaternions)  # normalised
+        x_predicted = s.x  # holds the prediction until the update
+        rate_predicted, q_predicted = v.rate, v.q
+        rate_predicted *= decay[:, None]
+        # P- = F P F^T + Q, written where the update reads it (the block below P- + R)
+        augmented = w.augmented
+        covariance = w.predicted_covariance
+        np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=covariance)
+        rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
+        w.augmented_flat[:, PREDICTED_RATE_DIAGONAL] += rate_variance[:, None]
+        if p.orientation_walk > 0.0 or p.rate_noise_in_orientation:
+            # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T)
+            walk = dt * (c.walk[0] + c.walk[1] * rate_variance * dt)
+            covariance[:, 3:, 3:] -= (walk[:, None] * q_predicted)[:, :, None] * q_predicted[:, None, :]
+            w.augmented_flat[:, PREDICTED_QUATERNION_DIAGONAL] += walk[:, None]
+
+        # --- the vectors to fit: accelerometer (low-passed in frame I) and magnetometer ---
+        vectors = w.vectors
+        if lowpass or p.estimate_magnetic_reference:
+            matrices = np.matmul((quaternions[:, :, :, None] * quaternions[:, :, None, :]).reshape(k, pairs, 16), ROTATION)  # M(q-), M(q_I_S)
+        if lowpass:
             # linear acceleration averages out in a non-rotating frame (velocity stays bounded):
             # low-pass the specific force in frame I of the gyro alone (not moved by the
             # corrections, so a constant error stays visible), then look at it from the sensor now
-            q_i_s = sm.unit_rows(multiply(s.gyroscope_orientation, _exp_half((gyr - s.gyroscope_bias) * dt[:, None])))
-            s.gyroscope_orientation[:] = q_i_s
-            matrix_i_s = rotation_matrix(q_i_s)
-            alpha = (1.0 - np.exp(dt * self._coefficients.acceleration_lowpass))[:, None]
+            matrix_i_s = matrices[:, 1].reshape(k, 3, 3)
             inertial = s.accelerometer_inertial_lowpass
-            inertial += alpha * (sm.mat_vec(matrix_i_s, acc) - inertial)
+            inertial += fading[:, 2:3] * (np.vecdot(matrix_i_s, raw_acc[:, None, :]) - inertial)
             if any_gap:
                 inertial[gap] = sm.mat_vec(matrix_i_s[gap], raw_acc[gap])  # stale after a gap
-            acc = sm.mat_vec(matrix_i_s.transpose(0, 2, 1), inertial)
-        acc_norm = sm.rows_norm(acc)
-        up = acc / acc_norm[:, None]
-        mag_norm = sm.rows_norm(mag)
-        mag_unit = mag / np.where(mag_usable, mag_norm, 1.0)[:, None]
+            np.vecdot(matrix_i_s.transpose(0, 2, 1), inertial[:, None, :], out=w.vectors_acc)
+        else:
+            w.vectors_acc[:] = raw_acc
+        w.vectors_mag[:] = mag
+        if not np.logical_and.reduce(mag_usable):
+            vectors[~mag_usable, 1] = UNIT_Z  # finite, weighs nothing
+        norms = np.sqrt(np.vecdot(vectors, vectors))
+        acc_norm = norms[:, 0]
+        body = vectors / norms[:, :, None]  # [up, field direction] in the sensor frame
         if p.estimate_magnetic_reference:
-            mag_usable = self._update_magnetic_reference(s, q_predicted, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap)
+            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap, at_rest)
 
-        # measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking)
-        mag_weight = np.where(mag_usable, p.magnetometer_weight, 0.0)
-        q_measured = self._fit(q_predicted, up, mag_unit, s.magnetic_dip, mag_weight, p.fit_iterations, start_is_unit=True)
+        # --- measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking) ---
+        mag_weight = mag_usable * p.magnetometer_weight
+        earth = self._earth(w, s.magnetic_dip)
+        q_measured = self._fit(w, q_predicted, body, earth, mag_weight, p.fit_iterations, start_is_unit=True)
         if any_gap:
             # after a gap the prediction may be far off: fit as on a first sample (from the closed
             # form with a field, from the prediction's heading without)
             rows = np.flatnonzero(gap)
             start = np.where(mag_usable[rows, None], fit.coarse_quaternion(raw_acc[rows], mag[rows]), q_predicted[rows])
-            q_measured[rows] = self._fit(start, up[rows], mag_unit[rows], s.magnetic_dip[rows], mag_weight[rows], p.initial_fit_iterations)
+            q_measured[rows] = self._fit(None, start, body[rows], earth[rows], mag_weight[rows], p.initial_fit_iterations)
         if p.keep_hemisphere or p.tangent_innovation:
-            alignment = sm.rows_dot(q_measured, q_predicted)
-            if p.keep_hemisphere:
-                q_measured = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
-                alignment = np.abs(alignment)
+            alignment = np.vecdot(q_measured, q_predicted)
             if p.tangent_innovation:
                 # the additive update moves q- in its tangent plane: the point there that normalises
-                # to the fit is z / (z . q-), so a large innovation (after a gap) is not cut short
-                q_measured = q_measured / np.maximum(np.abs(alignment), 0.1)[:, None]
+                # to the fit is z / (z . q-), so a large innovation (after a gap) is not cut short;
+                # its sign keeps the fit on the prediction's hemisphere
+                scale = np.maximum(np.abs(alignment), 0.1)
+                if p.keep_hemisphere:
+                    scale = np.copysign(scale, alignment)
+                q_measured /= scale[:, None]
+            else:
+                q_measured = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
 
-        # K = P- (P- + R)^-1 with H = I; x = x- + K (z - x-); P = P- - P- (P- + R)^-1 P-
-        # with L L^T = P- + R and Y = L^-1 P-: K (z - x-) = Y^T L^-1 (z - x-), P = P- - Y^T Y
-        innovation = np.concatenate([gyr - s.gyroscope_bias - rate_predicted, q_measured - q_predicted], axis=1)
-        noisy = self._measurement_noise(q_predicted, acc_norm, mag_usable, covariance)  # P- + R
-        whitened = np.ascontiguousarray(sm.cholesky_whiten(noisy, np.concatenate([covariance, innovation[:, :, None]], axis=2)))  # (k, 7, 8): [Y, L^-1 (z - x-)]
-        whitened_transposed = np.ascontiguousarray(whitened.transpose(0, 2, 1))
-        update = np.matmul(whitened_transposed, whitened[:, :, :STATE_SIZE])  # [Y^T Y; (Y^T w)^T]
-        s.x[:, :3] = rate_predicted + update[:, STATE_SIZE, :3]
-        s.x[:, 3:] = sm.unit_rows(q_predicted + update[:, STATE_SIZE, 3:])
-        covariance -= update[:, :STATE_SIZE]
-        s.covariance[:] = 0.5 * (covariance + covariance.transpose(0, 2, 1))
+        # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
+        # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
+        # One Cholesky factorisation of [[S, .], [(P-)^T; (z - x-)^T, c I]] gives L and, below it,
+        # [Y, y]^T (block Cholesky: the lower-left factor is B^T L^-T), whatever c > 0.
+        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, w.noisy)
+        innovation = w.innovation
+        np.subtract(corrected, rate_predicted, out=innovation[:, :3])
+        np.subtract(q_measured, q_predicted, out=innovation[:, 3:])
+        whitened = sm.cholesky_lower_blocks(augmented, STATE_SIZE, out=w.factor)  # (k, 8, 7): [Y^T; y^T]
+        update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
+        x_predicted += update[:, STATE_SIZE]
+        q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]
+        updated = np.subtract(covariance, update[:, :STATE_SIZE], out=w.product)
+        np.add(updated, updated.transpose(0, 2, 1), out=s.covariance)  # symmetric
+        s.covariance *= 0.5
 
-    def _measurement_noise(self, q, acc_norm, mag_usable, covariance):
-        """covariance + R (k, 7, 7). R: gyroscope block, then the fitted quaternion's block
-        (isotropic, or in earth-frame inclination/heading directions with adaptive deviations)."""
+    def _measurement_noise(self, w: _Scratch, q, acc_norm, mag_usable, covariance, out):
+        """covariance + R into ``out`` (k, 7, 7). R: gyroscope block, then the fitted quaternion's
+        block (isotropic, or in earth-frame inclination/heading directions with adaptive deviations)."""
         p = self.params
         k = q.shape[0]
-        noise = covariance + self._coefficients.gyroscope_noise  # a new array
         if not p.decoupled_noise:
-            noise.reshape(k, -1)[:, QUATERNION_DIAGONAL] += p.quaternion_noise**2  # a view: in place
-            if not mag_usable.all():
+            np.add(covariance, self._coefficients.isotropic_noise, out=out)
+            if not np.logical_and.reduce(mag_usable):
                 # no field: the fit keeps the predicted heading; say so in R, not only in z
                 heading = earth_tangent(q)[:, :, 2]  # dq = 1/2 Xi delta
-                noise[:, 3:, 3:] += (0.25 * LARGE_DEVIATION**2 * (~mag_usable).astype(float))[:, None, None] * (heading[:, :, None] * heading[:, None, :])
-            return noise
-        variances = np.empty((k, 3))
-        variances[:, :2] = p.inclination_noise**2
-        if p.acceleration_tolerance > 0.0:
-            excess = (acc_norm - p.gravity) / p.acceleration_tolerance
-            variances[:, :2] *= (1.0 + excess * excess)[:, None]
-        if p.acceleration_gate > 0.0:
-            variances[np.abs(acc_norm - p.gravity) > p.acceleration_gate, :2] = LARGE_DEVIATION**2
-        variances[:, 2] = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
-        # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + radial (the norm: tiny,
-        # the fit and the prediction are both unit)
-        tangent = earth_tangent(q)
-        block = np.matmul(tangent * variances[:, None, :], np.ascontiguousarray(tangent.transpose(0, 2, 1)))
-        block += p.inclination_noise**2 * (q[:, :, None] * q[:, None, :])
-        noise[:, 3:, 3:] += 0.25 * block
-        return noise
+                out[:, 3:, 3:] += (0.25 * LARGE_DEVIATION**2 * (~mag_usable).astype(float))[:, None, None] * (heading[:, :, None] * heading[:, None, :])
+            return
+        # variances of the fitted inclination (two directions) and heading, rad^2
+        inclination = p.inclination_noise**2
+        if p.acceleration_tolerance > 0.0 or p.acceleration_gate > 0.0:
+            excess = acc_norm - p.gravity
+            if p.acceleration_tolerance > 0.0:
+                inclination = inclination * (1.0 + np.square(excess / p.acceleration_tolerance))
+            if p.acceleration_gate > 0.0:
+                inclination = np.where(np.abs(excess) > p.acceleration_gate, LARGE_DEVIATION**2, inclination)
+        heading = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
+        # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + 1/4 inclination_noise^2 q q^T
+        # (radial: tiny, the fit and the prediction are both unit), Xi = [e_x q, e_y q, e_z q].
+        # {q, e_x q, e_y q, e_z q} is orthonormal for unit q, so Xi_x Xi_x^T + Xi_y Xi_y^T =
+        # I - q q^T - Xi_z Xi_z^T: R_q = 1/4 [i I + (i0 - i) q q^T + (h - i) Xi_z Xi_z^T]
+        basis = w.basis  # [q, e_z * q] in the quaternion's rows of the state, zero in the rates'
+        basis[:, 0, 3:] = q
+        np.multiply(q[:, ::-1], E_Z_LEFT_SIGNS, out=basis[:, 1, 3:])  # e_z * q = [-z, -y, x, w]
+        coefficients = w.coefficients
+        np.subtract(p.inclination_noise**2, inclination, out=coefficients[:, 0])
+        np.subtract(heading, inclination, out=coefficients[:, 1])
+        coefficients *= 0.25
+        noise = np.matmul((basis * coefficients[:, :, None]).transpose(0, 2, 1), basis)  # R, (k, 7, 7)
+        flat = noise.reshape(k, STATE_SIZE * STATE_SIZE)
+        flat[:, RATE_DIAGONAL] += p.gyroscope_noise**2
+        flat[:, QUATERNION_DIAGONAL] += np.multiply(0.25, inclination)[..., None]
+        np.add(covariance, noise, out=out)
 
-    def _update_bias(self, s: MarinsState, gyr, acc, dt) -> None:
-        """Rest detector on low-passed gyro and accelerometer; at rest the bias follows the gyro."""
+    def _update_bias(self, v: _Views, w: _Scratch, inputs, dt, fading):
+        """Rest detector on low-passed gyro and accelerometer; at rest the bias follows the gyro.
+        Returns the filters at rest."""
         p = self.params
-        alpha = (1.0 - np.exp(dt * self._coefficients.rest_filter))[:, None]
-        s.gyroscope_lowpass += alpha * (gyr - s.gyroscope_lowpass)
-        s.accelerometer_lowpass += alpha * (acc - s.accelerometer_lowpass)
-        gyro_deviation = sm.rows_norm(gyr - s.gyroscope_lowpass)
-        acc_deviation = sm.rows_norm(acc - s.accelerometer_lowpass)
-        still = (
-            (gyro_deviation < p.rest_gyroscope_threshold)
-            & (acc_deviation < p.rest_accelerometer_threshold)
-            & (sm.rows_norm(s.gyroscope_lowpass) < p.bias_limit)
-        )
-        s.rest_duration[:] = np.where(still, s.rest_duration + dt, 0.0)
-        at_rest = s.rest_duration > p.rest_time
+        s = v.state
+        lowpasses = v.lowpasses  # [gyroscope, accelerometer]
+        lowpasses += fading[:, 3, None, None] * (inputs[:, :2] - lowpasses)
+        deviations = w.deviations  # |gyr - its low-pass|, |acc - its low-pass|, |gyro low-pass|
+        np.subtract(inputs[:, :2], lowpasses, out=deviations[:, :2])
+        deviations[:, 2] = s.gyroscope_lowpass
+        still = np.logical_and.reduce(np.vecdot(deviations, deviations) < self._coefficients.rest_limits, axis=1)
+        rest = s.rest_duration
+        rest += dt
+        rest *= still  # zero when moving
+        at_rest = rest > p.rest_time
         if np.logical_or.reduce(at_rest):
             # the mean over this rest so far, then an average over the last bias_time
-            averaged = np.maximum(s.rest_duration - p.rest_time, dt)
-            beta = np.where(at_rest, np.maximum(dt / averaged, 1.0 - np.exp(dt * self._coefficients.bias)), 0.0)[:, None]
+            averaged = np.maximum(rest - p.rest_time, dt)
+            beta = np.where(at_rest, np.maximum(dt / averaged, fading[:, 4]), 0.0)[:, None]
             s.gyroscope_bias += beta * (s.gyroscope_lowpass - s.gyroscope_bias)
+        return at_rest
 
-    def _update_magnetic_reference(self, s: MarinsState, q, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap):
+    def _update_magnetic_reference(self, w: _Scratch, s: MarinsState, vertical_row, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap, at_rest):
         """Average the field's dip (in the predicted earth frame) and strength while undisturbed;
         reject disturbed samples; adopt a new, steady field after a while. Returns usable rows.
         After a gap the prediction says nothing about the dip: only the strength is checked."""
         p = self.params
         # dip from the earth-frame vertical of the field: (M(q) m)_z = third row of M(q) . m
-        vertical = sm.rows_dot(sm.bilinear(q, q, ROTATION_VERTICAL_ROW), mag_unit)
-        dip = np.arcsin(np.minimum(np.maximum(-vertical, -1.0), 1.0))
-        known = np.isfinite(s.magnetic_norm)
-        if not np.logical_and.reduce(known):
-            fresh = mag_usable & ~known  # first field of a 6-axis start
+        dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0))
+        if not np.logical_and.reduce(s.magnetic_norm == s.magnetic_norm):  # NaN until known
+            fresh = mag_usable & np.isnan(s.magnetic_norm)  # first field of a 6-axis start
             s.magnetic_dip[:] = np.where(fresh, dip, s.magnetic_dip)
             s.magnetic_norm[:] = np.where(fresh, mag_norm, s.magnetic_norm)
-            known = np.isfinite(s.magnetic_norm)
-        reference_norm = np.where(known, s.magnetic_norm, 1.0)
-        disturbed = np.zeros(mag_usable.shape, dtype=bool)
-        if p.magnetic_norm_tolerance > 0.0:
-            disturbed |= np.abs(mag_norm / reference_norm - 1.0) > p.magnetic_norm_tolerance
-        if p.magnetic_dip_tolerance > 0.0:
-            disturbed |= (np.abs(dip - s.magnetic_dip) > p.magnetic_dip_tolerance) & ~gap
-        disturbed &= mag_usable
-        # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
-        if p.gyroscope_bias:
-            calm = s.rest_duration > p.rest_time
+            reference_norm = np.where(np.isnan(s.magnetic_norm), 1.0, s.magnetic_norm)
         else:
-            calm = np.abs(acc_norm - p.gravity) < 0.5
-        learn = mag_usable & ~disturbed & calm & ~gap
+            reference_norm = s.magnetic_norm
+        # disturbed: strength or dip off the reference (the dip not after a gap)
+        deviations = w.field_deviations
+        np.divide(mag_norm, reference_norm, out=deviations[:, 0])
+        deviations[:, 0] -= 1.0
+        np.subtract(dip, s.magnetic_dip, out=deviations[:, 1])
+        far = np.abs(deviations) > self._field_tolerances
+        if gap is not None:
+            far[:, 1] &= ~gap
+        far = far[:, 0] | far[:, 1]
+        disturbed = mag_usable & far
+        # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
+        calm = at_rest if at_rest is not None else np.abs(acc_norm - p.gravity) < 0.5
+        learn = calm & mag_usable
+        learn &= ~far
+        if gap is not None:
+            learn &= ~gap
         if np.logical_or.reduce(learn):
             age = s.magnetic_reference_age + dt
             alpha = np.where(learn, np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 0.0)
@@ -660,12 +800,26 @@ class MarinsBank:
         return mag_usable & (~disturbed | adopt)
 
 
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a^-1 b for stacks (k, n, n), (k, n, m): the LAPACK kernel of np.linalg.solve, per filter,
+    without the wrapper's checks (a is positive definite here)."""
+    return _umath_linalg.solve(a, b, signature="dd->d")
+
+
 RATE_DIAGONAL = slice(0, 17, 8)  # the rate diagonal of a flattened 7 x 7 matrix (a view)
 QUATERNION_DIAGONAL = slice(24, 49, 8)
-GAUSS_NEWTON_PRIOR = 1e-6 * np.eye(4)
-IDENTITY_4 = np.eye(4)
-TRACE_COLUMNS = slice(7, 7 + STATE_SIZE * STATE_SIZE, STATE_SIZE + 1)  # the covariance diagonal in a packed row
-ONES_7 = np.ones((CHUNK, STATE_SIZE))
+GAUSS_NEWTON_PRIOR = 1e-6  # mu, the weight of the fit's prior
+TRACE_COLUMNS = slice(PACKED_COLUMNS["covariance"], PACKED_COLUMNS["covariance"] + STATE_SIZE * STATE_SIZE, STATE_SIZE + 1)  # the covariance diagonal in a packed row
+ONES_7 = np.ones(STATE_SIZE)
+AUGMENTED_SIZE = 2 * STATE_SIZE + 1
+AUGMENTED_PAD = slice(STATE_SIZE * (AUGMENTED_SIZE + 1), None, AUGMENTED_SIZE + 1)  # diagonal of the c I block, flattened
+AUGMENTED_PAD_VARIANCE = 1e150  # c: any c > |[Y, y]|^2 keeps the factorisation positive; its factor is unused
+# the diagonals of P-'s rate and quaternion blocks in the flattened augmented matrix
+PREDICTED_RATE_DIAGONAL = slice(STATE_SIZE * AUGMENTED_SIZE, STATE_SIZE * AUGMENTED_SIZE + 3 * (AUGMENTED_SIZE + 1), AUGMENTED_SIZE + 1)
+PREDICTED_QUATERNION_DIAGONAL = slice((STATE_SIZE + 3) * AUGMENTED_SIZE + 3, (STATE_SIZE + 7) * AUGMENTED_SIZE + 3, AUGMENTED_SIZE + 1)
+UNIT_Z = np.array([0.0, 0.0, 1.0])
+E_Z_LEFT_SIGNS = np.array([-1.0, -1.0, 1.0, 1.0])  # e_z * q = [-z, -y, x, w] * these on q reversed
+USABLE_SQUARES = np.array([-1.0, 1e-18, 1e-18])  # squared norms: gyro any, accelerometer and field > (1e-9)^2
 
 
 class FirstApproachBank(MarinsBank):
@@ -674,8 +828,10 @@ class FirstApproachBank(MarinsBank):
     accelerometer_noise: float = 0.05  # deviation of each normalised accelerometer component
     magnetometer_noise: float = 0.05  # deviation of each normalised magnetometer component
 
-    def _step(self, s: MarinsState, gyr, acc, mag, dt, mag_usable) -> None:
+    def _step(self, v: _Views, w: _Scratch, inputs, dt, mag_usable) -> None:
         p = self.params
+        s = v.state
+        gyr, acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
         dt = dt + s.skipped_time
         s.skipped_time[:] = 0.0
         rate_predicted, q_predicted, covariance = self._predict(s, dt)
