@@ -8,9 +8,11 @@ the microseconds). Best of ``--repeats`` runs.
 One update = one sample of one segment's filter. Ours run batched (``--suits`` suits x 15
 segments per call, as the worker pool calls them); the peers run as their packages offer:
 VQF's C++ batch call over one recording, imufusion's C update per sample called from Python,
-the ahrs package's Python loops. CPU time of this process (time.process_time), single thread.
+the ahrs package's Python loops. CPU time of this process (time.process_time), single thread;
+each of our figures is the best of ``--repeats`` runs (the machine is shared: others' load
+only ever adds time).
 
-    python benchmarks/bench_estimator_speed.py [--suits 100] [--calls 40] [--repeats 5] [--latency-only]
+    python benchmarks/bench_estimator_speed.py [--suits 100] [--calls 8] [--repeats 5] [--latency-only]
 """
 
 from __future__ import annotations
@@ -80,9 +82,10 @@ def call_microseconds(name: str, filters: int, calls: int, repeats: int) -> tupl
     return 1e6 * best_cpu_seconds(run_calls, repeats) / calls, 1e6 * best_cpu_seconds(run_matmuls, repeats) / calls
 
 
-def bench_bank(name: str, filters: int, calls: int) -> float:
-    """Updates/s of one bank of ``filters`` filters, every filter stepped in each call."""
-    gyr, acc, mag = synthetic_samples(calls + 1)
+def bench_bank(name: str, filters: int, calls: int, repeats: int = 5) -> float:
+    """Updates/s of one bank of ``filters`` filters, every filter stepped in each call; the best
+    of ``repeats`` runs of ``calls`` calls (others' load only ever adds time)."""
+    gyr, acc, mag = synthetic_samples(calls * repeats + 1)
     bank = make_bank(name, filters)
     idx = np.arange(filters)
     dt = np.full(filters, 1.0 / RATE)
@@ -93,7 +96,8 @@ def bench_bank(name: str, filters: int, calls: int) -> float:
         bank.update(idx, gyr[i] + offsets, acc[i] + offsets, mag[i] + offsets, dt, valid)
 
     step(0)  # initialisation is not the steady state
-    seconds = cpu_seconds(lambda: [step(i) for i in range(1, calls + 1)])
+    samples = iter(range(1, calls * repeats + 1))
+    seconds = best_cpu_seconds(lambda: [step(next(samples)) for _ in range(calls)], repeats)
     return filters * calls / seconds
 
 
@@ -132,8 +136,8 @@ def bench_ahrs(kind: str, count: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suits", type=int, default=100, help="suits of 15 segments in one batch (default 100)")
-    parser.add_argument("--calls", type=int, default=40, help="batched calls to time (default 40)")
-    parser.add_argument("--repeats", type=int, default=5, help="runs per latency figure, the best is kept (default 5)")
+    parser.add_argument("--calls", type=int, default=8, help="batched calls per timed run (default 8)")
+    parser.add_argument("--repeats", type=int, default=5, help="runs per figure, the best is kept (default 5)")
     parser.add_argument("--latency-only", action="store_true", help="only the per-call table")
     args = parser.parse_args(argv)
     filters = args.suits * SEGMENTS
@@ -146,9 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     print()
     rows = []
     for name, label in (("marins", "second approach, real-sensor"), ("marins-paper", "second approach, paper"), ("marins-first", "first approach (9 outputs)")):
-        rows.append((name, f"batch {filters} filters, {label}", bench_bank(name, filters, args.calls)))
-    rows.append(("marins", f"batch {SEGMENTS} filters (one suit)", bench_bank("marins", SEGMENTS, 200)))
-    rows.append(("marins", "one filter per call", bench_bank("marins", 1, 500)))
+        rows.append((name, f"batch {filters} filters, {label}", bench_bank(name, filters, args.calls, args.repeats)))
+    rows.append(("marins", f"batch {SEGMENTS} filters (one suit)", bench_bank("marins", SEGMENTS, 200, args.repeats)))
+    rows.append(("marins", "one filter per call", bench_bank("marins", 1, 500, args.repeats)))
     rows.append(("vqf 9D", "C++ batch over one recording", bench_vqf(20000)))
     rows.append(("imufusion", "C update per sample, from Python", bench_imufusion(20000)))
     rows.append(("ahrs EKF", "Python loop", bench_ahrs("ekf", 3000)))

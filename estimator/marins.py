@@ -19,10 +19,14 @@ only turns heading); the accelerometer low-passed in the gyro's non-rotating fra
 acceleration averages out) with its noise raised by | |acc| - g |; magnetic disturbances rejected
 by strength and dip; gyroscope bias averaged at rest; a long tau; gaps restart the fit.
 
-Cost per call (the worker pool calls with 8..60 filters): the state is packed, one row of
+Cost per call (the worker pool calls with 8..60 filters; at that size every numpy call costs
+about the same, so the step is written to make few): the state is packed, one row of
 PACKED_SIZE floats per filter, taken and put back once per call; the quaternion algebra is
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
-(one numpy call for all filters, the same kernel for each filter whatever their number).
+(one numpy call for all filters, the same kernel for each filter whatever their number); the
+exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
+as a pair; the Kalman update is one LAPACK Cholesky factorisation of an augmented matrix per
+filter (no triangular substitution); buffers of each call size are reused.
 """
 
 from __future__ import annotations
@@ -339,7 +343,7 @@ class _Scratch:
         self.coefficients = np.empty((k, 2))
         # [[P- + R, 0], [(P-)^T; (z - x-)^T, c I]]: its Cholesky factor holds L and [L^-1 P-, L^-1 (z - x-)]^T
         self.augmented = np.zeros((k, AUGMENTED_SIZE, AUGMENTED_SIZE))
-        self.augmented_flat = self.augmented.reshape(k, -1)
+        self.augmented_flat = self.augmented.reshape(k, AUGMENTED_SIZE * AUGMENTED_SIZE)
         self.augmented_flat[:, AUGMENTED_PAD] = AUGMENTED_PAD_VARIANCE
         self.noisy = self.augmented[:, :STATE_SIZE, :STATE_SIZE]  # P- + R
         self.predicted_covariance = self.augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE]  # P- (symmetric)
@@ -378,6 +382,8 @@ class MarinsBank:
         """One sample for each filter in ``idx`` (unique). Returns q (k, 4), rate (k, 3), cov_trace (k,)."""
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)
         k = idx.shape[0]
+        if k == 0:
+            return np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0)
         part, views, scratch, inputs = self._workspace(k)
         inputs[:, 0] = np.asarray(gyr, dtype=float).reshape(k, 3)
         inputs[:, 1] = np.asarray(acc, dtype=float).reshape(k, 3)
@@ -389,13 +395,13 @@ class MarinsBank:
         if dt.shape != (k,):
             dt = np.full(k, dt)
         dt = np.fmax(dt, 0.0)  # NaN, inf and negative intervals count 0
-        if k and np.maximum.reduce(dt) == np.inf:
+        if np.maximum.reduce(dt) == np.inf:
             dt = np.where(dt < np.inf, dt, 0.0)
         # usable: finite gyro, a finite non-zero accelerometer (magnetometer: flagged valid too)
         squares = np.vecdot(inputs, inputs)  # |gyr|^2, |acc|^2, |mag|^2, NaN or inf where a component is
         fine = np.isfinite(squares) & (squares > USABLE_SQUARES)
         usable = fine[:, 0] & fine[:, 1]
-        mag_usable = fine[:, 2] & mag_valid
+        mag_usable = fine[:, 2] & np.asarray(mag_valid, dtype=bool)
         started = self._initialised[idx]
 
         if np.logical_and.reduce(usable & started):  # the steady state: every filter tracking
@@ -500,7 +506,8 @@ class MarinsBank:
     def _earth(w: _Scratch, dip) -> np.ndarray:
         """[gravity, field] in the earth frame: up, and [0, cos dip, -sin dip] (k, 2, 3)."""
         earth = w.earth
-        earth[:, 1, 1] = np.cos(dip)  # computed contiguous, then stored
+        dip = np.ascontiguousarray(dip)  # a packed column: contiguous, the same cos/sin loop for any k
+        earth[:, 1, 1] = np.cos(dip)
         earth[:, 1, 2] = -np.sin(dip)
         return earth
 

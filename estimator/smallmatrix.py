@@ -2,9 +2,11 @@
 
 A filter's result must not depend on how many filters share the call. Two kinds of kernels
 keep that: elementwise arithmetic (every entry a fixed-order sum of that filter's own entries),
-and per-filter kernels (stacked np.matmul, np.vecdot, LAPACK through np.linalg), which run
-the same code on each filter's matrix whatever k is. A flat 2-D BLAS product over all filters
-would not: its blocking can depend on k.
+and per-filter kernels (stacked np.matmul, np.vecdot, LAPACK through np.linalg's gufuncs),
+which run the same code on each filter's matrix whatever k is. A flat 2-D BLAS product over
+all filters would not: its blocking can depend on k. Transcendental functions (exp, sin, ...)
+are fed contiguous arrays: numpy's SIMD and scalar loops may differ in the last bit, and which
+one runs can depend on the layout.
 """
 
 from __future__ import annotations
