@@ -25,8 +25,8 @@ PACKED_SIZE floats per filter, taken and put back once per call; the quaternion 
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
 (one numpy call for all filters, the same kernel for each filter whatever their number); the
 exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
-as a pair; the Kalman update is one LAPACK Cholesky factorisation of an augmented matrix per
-filter (no triangular substitution); buffers of each call size are reused.
+as a pair; the Kalman update is one LAPACK Cholesky factorisation per filter and one forward
+substitution with the filters last (long contiguous rows); buffers of each call size are reused.
 """
 
 from __future__ import annotations
@@ -341,14 +341,9 @@ class _Scratch:
         self.field_deviations = np.empty((k, 2))
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
-        # [[P- + R, 0], [(P-)^T; (z - x-)^T, c I]]: its Cholesky factor holds L and [L^-1 P-, L^-1 (z - x-)]^T
-        self.augmented = np.zeros((k, AUGMENTED_SIZE, AUGMENTED_SIZE))
-        self.augmented_flat = self.augmented.reshape(k, AUGMENTED_SIZE * AUGMENTED_SIZE)
-        self.augmented_flat[:, AUGMENTED_PAD] = AUGMENTED_PAD_VARIANCE
-        self.noisy = self.augmented[:, :STATE_SIZE, :STATE_SIZE]  # P- + R
-        self.predicted_covariance = self.augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE]  # P- (symmetric)
-        self.innovation = self.augmented[:, 2 * STATE_SIZE, :STATE_SIZE]  # z - x-
-        self.factor = np.empty((k, AUGMENTED_SIZE, AUGMENTED_SIZE))
+        self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
+        self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
+        self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
 
 
@@ -614,16 +609,15 @@ class MarinsBank:
         rate_predicted, q_predicted = v.rate, v.q
         rate_predicted *= decay[:, None]
         # P- = F P F^T + Q, written where the update reads it (the block below P- + R)
-        augmented = w.augmented
-        covariance = w.predicted_covariance
-        np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=covariance)
+        covariance = np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=w.predicted)
+        flat = covariance.reshape(k, STATE_SIZE * STATE_SIZE)
         rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
-        w.augmented_flat[:, PREDICTED_RATE_DIAGONAL] += rate_variance[:, None]
+        flat[:, RATE_DIAGONAL] += rate_variance[:, None]
         if p.orientation_walk > 0.0 or p.rate_noise_in_orientation:
             # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T)
             walk = dt * (c.walk[0] + c.walk[1] * rate_variance * dt)
             covariance[:, 3:, 3:] -= (walk[:, None] * q_predicted)[:, :, None] * q_predicted[:, None, :]
-            w.augmented_flat[:, PREDICTED_QUATERNION_DIAGONAL] += walk[:, None]
+            flat[:, QUATERNION_DIAGONAL] += walk[:, None]
 
         # --- the vectors to fit: accelerometer (low-passed in frame I) and magnetometer ---
         vectors = w.vectors
@@ -675,13 +669,13 @@ class MarinsBank:
 
         # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
         # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
-        # One Cholesky factorisation of [[S, .], [(P-)^T; (z - x-)^T, c I]] gives L and, below it,
-        # [Y, y]^T (block Cholesky: the lower-left factor is B^T L^-T), whatever c > 0.
-        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, w.noisy)
-        innovation = w.innovation
-        np.subtract(corrected, rate_predicted, out=innovation[:, :3])
-        np.subtract(q_measured, q_predicted, out=innovation[:, 3:])
-        whitened = sm.cholesky_lower_blocks(augmented, STATE_SIZE, out=w.factor)  # (k, 8, 7): [Y^T; y^T]
+        noisy = w.noisy
+        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, noisy)
+        right = w.right_last  # [P-, z - x-] filters-last (7, 8, k)
+        right[:, :STATE_SIZE] = covariance.transpose(1, 2, 0)
+        np.subtract(corrected.T, rate_predicted.T, out=right[:3, STATE_SIZE])
+        np.subtract(q_measured.T, q_predicted.T, out=right[3:, STATE_SIZE])
+        whitened = sm.cholesky_whitened_rows(noisy, right)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
         q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]
@@ -818,12 +812,6 @@ QUATERNION_DIAGONAL = slice(24, 49, 8)
 GAUSS_NEWTON_PRIOR = 1e-6  # mu, the weight of the fit's prior
 TRACE_COLUMNS = slice(PACKED_COLUMNS["covariance"], PACKED_COLUMNS["covariance"] + STATE_SIZE * STATE_SIZE, STATE_SIZE + 1)  # the covariance diagonal in a packed row
 ONES_7 = np.ones(STATE_SIZE)
-AUGMENTED_SIZE = 2 * STATE_SIZE + 1
-AUGMENTED_PAD = slice(STATE_SIZE * (AUGMENTED_SIZE + 1), None, AUGMENTED_SIZE + 1)  # diagonal of the c I block, flattened
-AUGMENTED_PAD_VARIANCE = 1e150  # c: any c > |[Y, y]|^2 keeps the factorisation positive; its factor is unused
-# the diagonals of P-'s rate and quaternion blocks in the flattened augmented matrix
-PREDICTED_RATE_DIAGONAL = slice(STATE_SIZE * AUGMENTED_SIZE, STATE_SIZE * AUGMENTED_SIZE + 3 * (AUGMENTED_SIZE + 1), AUGMENTED_SIZE + 1)
-PREDICTED_QUATERNION_DIAGONAL = slice((STATE_SIZE + 3) * AUGMENTED_SIZE + 3, (STATE_SIZE + 7) * AUGMENTED_SIZE + 3, AUGMENTED_SIZE + 1)
 UNIT_Z = np.array([0.0, 0.0, 1.0])
 E_Z_LEFT_SIGNS = np.array([-1.0, -1.0, 1.0, 1.0])  # e_z * q = [-z, -y, x, w] * these on q reversed
 USABLE_SQUARES = np.array([-1.0, 1e-18, 1e-18])  # squared norms: gyro any, accelerometer and field > (1e-9)^2

@@ -243,7 +243,7 @@ def forward_substitute_rows_last(lower: np.ndarray, b: np.ndarray) -> np.ndarray
     scaled by their diagonal, y_i = b_i / L_ii - sum_j<i (L_ij / L_ii) y_j, one outer product
     taken out of the rows below per row."""
     n = lower.shape[0]
-    diagonal = lower[DIAGONAL[n], DIAGONAL[n]][:, None]  # (n, 1, k)
+    diagonal = lower.reshape(n * n, -1)[:: n + 1, None]  # (n, 1, k), a view
     unit = lower / diagonal
     y = b / diagonal
     for i in range(n - 1):
@@ -251,51 +251,24 @@ def forward_substitute_rows_last(lower: np.ndarray, b: np.ndarray) -> np.ndarray
     return y
 
 
-DIAGONAL = {n: np.arange(n) for n in range(1, 10)}
-
-
-def forward_substitute(lower: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve L y = b for lower-triangular L (k, n, n), b (k, n, m), contiguous (k, n, m): with
-    the rows scaled by their diagonal, y_i = b_i / L_ii - sum_j<i (L_ij / L_ii) y_j, one outer
-    product taken out of the rows below per row (elementwise: the same arithmetic whatever k)."""
-    n = lower.shape[1]
-    diagonal = np.ascontiguousarray(lower.reshape(-1, n * n)[:, :: n + 1])[:, :, None]  # (k, n, 1)
-    unit = lower / diagonal
-    y = b / diagonal
-    for i in range(n - 1):
-        y[:, i + 1 :] -= unit[:, i + 1 :, i, None] * y[:, i, None, :]
-    return y
+def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
+    """(L^-1 b)^T with L L^T = a (SPD) for a (k, n, n) and b given filters-last (n, m, k):
+    LAPACK's Cholesky per filter (the kernel of np.linalg.cholesky, the same whatever k), then
+    the forward substitution filters-last (each step one pass over contiguous rows of k).
+    Contiguous (k, m, n). A filter whose a is not positive definite (or not finite) is
+    factorised by ``whiten_last`` instead, alone, so the others keep the result they would
+    have had without it."""
+    with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
+        lower = _umath_linalg.cholesky_lo(a, signature="d->d")
+    y = forward_substitute_rows_last(filters_last(lower), b_last)  # (n, m, k)
+    failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
+    if np.logical_or.reduce(failed):
+        rows = np.flatnonzero(failed)
+        augmented = np.concatenate([a[rows], b_last[:, :, rows].transpose(2, 0, 1)], axis=2)
+        y[:, :, rows] = whiten_last(filters_last(augmented), a.shape[1])
+    return np.ascontiguousarray(y.transpose(2, 1, 0))
 
 
 def cholesky_whiten(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """L^-1 b with L L^T = a (SPD) for a (k, n, n), b (k, n, m): LAPACK's Cholesky per filter
-    (the kernel of np.linalg.cholesky, the same whatever k), then the forward substitution. A
-    filter whose a is not positive definite (or not finite) is factorised by ``whiten_last``
-    instead, alone, so the others keep the result they would have had without it."""
-    with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
-        lower = _umath_linalg.cholesky_lo(a, signature="d->d")
-    y = forward_substitute(lower, b)
-    failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
-    if np.logical_or.reduce(failed):
-        rows = np.flatnonzero(failed)
-        y[rows] = filters_first(whiten_last(filters_last(np.concatenate([a[rows], b[rows]], axis=2)), a.shape[1]))
-    return y
-
-
-def cholesky_lower_blocks(augmented: np.ndarray, n: int, out: np.ndarray | None = None) -> np.ndarray:
-    """[L^-1 b]^T for augmented = [[a, .], [b^T, c]] (k, n + m, n + m), L L^T = a: the lower-left
-    block of the Cholesky factor of the augmented matrix (block Cholesky: it is b^T L^-T; c
-    only has to keep the factorisation positive). One LAPACK factorisation per filter (the kernel
-    of np.linalg.cholesky, reading the lower triangle), no substitution. A filter whose ``a`` is
-    not positive definite (or not finite) is whitened by ``whiten_last`` instead, alone (``a``
-    written whole, symmetric), so the others keep the result they would have had. (k, m, n)"""
-    with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
-        lower = _umath_linalg.cholesky_lo(augmented, signature="d->d", out=out)
-    blocks = lower[:, n:, :n]
-    failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
-    if np.logical_or.reduce(failed):
-        rows = np.flatnonzero(failed)
-        a = augmented[rows, :n, :n]
-        b = augmented[rows, n:, :n].transpose(0, 2, 1)
-        blocks[rows] = filters_first(whiten_last(filters_last(np.concatenate([a, b], axis=2)), n)).transpose(0, 2, 1)
-    return blocks
+    """L^-1 b with L L^T = a (SPD) for a (k, n, n), b (k, n, m), as ``cholesky_whitened_rows``."""
+    return cholesky_whitened_rows(a, filters_last(b)).transpose(0, 2, 1)

@@ -92,29 +92,6 @@ def test_cholesky_whiten_solves_and_isolates_bad_matrices():
     assert np.isfinite(result[1]).all() and np.isnan(result[4]).any()
 
 
-def test_one_cholesky_of_the_augmented_matrix_whitens_and_isolates_bad_matrices():
-    """The update's kernel: the lower-left block of chol([[a, .], [b^T, c I]]) is (L^-1 b)^T."""
-    rng = np.random.default_rng(1)
-    k, n, m = 6, STATE_SIZE, STATE_SIZE + 1
-    a = rng.normal(size=(k, n, n))
-    a = a @ a.transpose(0, 2, 1) + np.eye(n)
-    b = rng.normal(size=(k, n, m))
-    augmented = np.zeros((k, n + m, n + m))
-    augmented[:, :n, :n] = a
-    augmented[:, n:, :n] = b.transpose(0, 2, 1)
-    augmented[:, n:, n:] = 1e150 * np.eye(m)
-    expected = np.linalg.solve(np.linalg.cholesky(a), b).transpose(0, 2, 1)
-    assert np.allclose(sm.cholesky_lower_blocks(augmented, n), expected, rtol=0, atol=1e-12)
-    bad = augmented.copy()
-    bad[1, :n, :n] = -np.eye(n)  # not positive definite: whitened alone (clamped), finite
-    bad[4, 0, 0] = np.nan
-    with np.errstate(invalid="ignore"):
-        result = sm.cholesky_lower_blocks(bad, n)
-    keep = [0, 2, 3, 5]
-    assert np.array_equal(result[keep], sm.cholesky_lower_blocks(augmented[keep], n))
-    assert np.isfinite(result[1]).all() and np.isnan(result[4]).any()
-
-
 @pytest.mark.parametrize("name", FILTER_NAMES)
 def test_packed_state_round_trips_through_get_and_set(name):
     gyr, acc, mag = samples(15, 2)
