@@ -531,7 +531,7 @@ class MarinsBank:
             # q <- q + (J^T W J + mu I)^-1 (J^T W eps - mu (q - start))  (eq. 23, with a weak prior
             # that keeps heading where it started when there is no field)
             normal = np.matmul(weighted, stacked)  # [J^T W J, J^T W eps]
-            normal.reshape(k, 20)[:, 0:20:6] += GAUSS_NEWTON_PRIOR
+            normal += GAUSS_NEWTON_PRIOR_MATRIX
             gradient = normal[:, :, 4:]
             if q is not start:  # the prior's pull is zero on the first step from a unit start
                 gradient -= GAUSS_NEWTON_PRIOR * (q - start)[:, :, None]
@@ -680,8 +680,8 @@ class MarinsBank:
         x_predicted += update[:, STATE_SIZE]
         q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]
         updated = np.subtract(covariance, update[:, :STATE_SIZE], out=w.product)
-        np.add(updated, updated.transpose(0, 2, 1), out=s.covariance)  # symmetric
-        s.covariance *= 0.5
+        symmetric = np.add(updated, updated.transpose(0, 2, 1), out=noisy)
+        np.multiply(symmetric, 0.5, out=s.covariance)
 
     def _measurement_noise(self, w: _Scratch, q, acc_norm, mag_usable, covariance, out):
         """covariance + R into ``out`` (k, 7, 7). R: gyroscope block, then the fitted quaternion's
@@ -810,6 +810,7 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 RATE_DIAGONAL = slice(0, 17, 8)  # the rate diagonal of a flattened 7 x 7 matrix (a view)
 QUATERNION_DIAGONAL = slice(24, 49, 8)
 GAUSS_NEWTON_PRIOR = 1e-6  # mu, the weight of the fit's prior
+GAUSS_NEWTON_PRIOR_MATRIX = np.concatenate([GAUSS_NEWTON_PRIOR * np.eye(4), np.zeros((4, 1))], axis=1)  # [mu I, 0]
 TRACE_COLUMNS = slice(PACKED_COLUMNS["covariance"], PACKED_COLUMNS["covariance"] + STATE_SIZE * STATE_SIZE, STATE_SIZE + 1)  # the covariance diagonal in a packed row
 ONES_7 = np.ones(STATE_SIZE)
 UNIT_Z = np.array([0.0, 0.0, 1.0])
