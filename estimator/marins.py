@@ -244,7 +244,6 @@ LEFT_VECTOR_PART = sm.linear_tensor(lambda q: np.stack([_multiply(q, _with_zero_
 RIGHT = sm.linear_tensor(lambda p: np.stack([_multiply(e[None], p) for e in np.eye(4)], axis=-1), 4)
 EARTH_TANGENT = sm.linear_tensor(lambda q: np.stack([_multiply(_with_zero_scalar(e[None]), q) for e in np.eye(3)], axis=-1), 4)
 ROTATION = sm.bilinear_tensor(lambda p, q: np.stack([_rotation_bilinear(p, q, e[None]) for e in np.eye(3)], axis=-1), 4, 4)
-ROTATION_VERTICAL_ROW = np.ascontiguousarray(ROTATION[:, 6:9])  # the third row of M(q): earth up
 # d(M(q) y)/dq as a bilinear form of (q, y): (12, 12) -> (3, 4)
 ROTATION_JACOBIAN = sm.bilinear_tensor(lambda q, y: fit.rotation_jacobian(q, y), 4, 3)
 # the same with a zero fifth column per row: [J, 0] (12, 15), room for the residual
@@ -608,7 +607,7 @@ class MarinsBank:
         x_predicted = s.x  # holds the prediction until the update
         rate_predicted, q_predicted = v.rate, v.q
         rate_predicted *= decay[:, None]
-        # P- = F P F^T + Q, written where the update reads it (the block below P- + R)
+        # P- = F P F^T + Q  (eqs. 9-15, discretised for the measured interval dt)
         covariance = np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=w.predicted)
         flat = covariance.reshape(k, STATE_SIZE * STATE_SIZE)
         rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
