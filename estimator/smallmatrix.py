@@ -2,14 +2,17 @@
 
 A filter's result must not depend on how many filters share the call. Two kinds of kernels
 keep that: elementwise arithmetic (every entry a fixed-order sum of that filter's own entries),
-and per-filter kernels (stacked np.matmul, np.vecdot, LAPACK through np.linalg), which run
-the same code on each filter's matrix whatever k is. A flat 2-D BLAS product over all filters
-would not: its blocking can depend on k.
+and per-filter kernels (stacked np.matmul, np.vecdot, LAPACK through np.linalg's gufuncs),
+which run the same code on each filter's matrix whatever k is. A flat 2-D BLAS product over
+all filters would not: its blocking can depend on k. Transcendental functions (exp, sin, ...)
+are fed contiguous arrays: numpy's SIMD and scalar loops may differ in the last bit, and which
+one runs can depend on the layout.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numpy.linalg import _umath_linalg
 
 
 def filters_last(a: np.ndarray) -> np.ndarray:
@@ -240,7 +243,7 @@ def forward_substitute_rows_last(lower: np.ndarray, b: np.ndarray) -> np.ndarray
     scaled by their diagonal, y_i = b_i / L_ii - sum_j<i (L_ij / L_ii) y_j, one outer product
     taken out of the rows below per row."""
     n = lower.shape[0]
-    diagonal = lower[DIAGONAL[n], DIAGONAL[n]][:, None]  # (n, 1, k)
+    diagonal = lower.reshape(n * n, -1)[:: n + 1, None]  # (n, 1, k), a view
     unit = lower / diagonal
     y = b / diagonal
     for i in range(n - 1):
@@ -248,27 +251,24 @@ def forward_substitute_rows_last(lower: np.ndarray, b: np.ndarray) -> np.ndarray
     return y
 
 
-DIAGONAL = {n: np.arange(n) for n in range(1, 10)}
+def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
+    """(L^-1 b)^T with L L^T = a (SPD) for a (k, n, n) and b given filters-last (n, m, k):
+    LAPACK's Cholesky per filter (the kernel of np.linalg.cholesky, the same whatever k), then
+    the forward substitution filters-last (each step one pass over contiguous rows of k).
+    Contiguous (k, m, n). A filter whose a is not positive definite (or not finite) is
+    factorised by ``whiten_last`` instead, alone, so the others keep the result they would
+    have had without it."""
+    with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
+        lower = _umath_linalg.cholesky_lo(a, signature="d->d")
+    y = forward_substitute_rows_last(filters_last(lower), b_last)  # (n, m, k)
+    failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
+    if np.logical_or.reduce(failed):
+        rows = np.flatnonzero(failed)
+        augmented = np.concatenate([a[rows], b_last[:, :, rows].transpose(2, 0, 1)], axis=2)
+        y[:, :, rows] = whiten_last(filters_last(augmented), a.shape[1])
+    return np.ascontiguousarray(y.transpose(2, 1, 0))
 
 
 def cholesky_whiten(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """L^-1 b with L L^T = a (SPD) for a (k, n, n), b (k, n, m): LAPACK's Cholesky per filter
-    (the same kernel whatever k), then the forward substitution filters-last. A filter whose
-    a is not positive definite (or not finite) is factorised by ``whiten_last`` instead, alone,
-    so the others keep the result they would have had without it."""
-    try:
-        lower = np.linalg.cholesky(a)
-        rows = None
-    except np.linalg.LinAlgError:
-        lower = np.zeros_like(a)
-        rows = []
-        for i in range(a.shape[0]):
-            try:
-                lower[i] = np.linalg.cholesky(a[i])
-            except np.linalg.LinAlgError:
-                rows.append(i)
-                lower[i] = np.eye(a.shape[1])  # a placeholder, replaced below
-    y = forward_substitute_rows_last(filters_last(lower), filters_last(b))
-    if rows:
-        y[..., rows] = whiten_last(filters_last(np.concatenate([a[rows], b[rows]], axis=2)), a.shape[1])
-    return filters_first(y)
+    """L^-1 b with L L^T = a (SPD) for a (k, n, n), b (k, n, m), as ``cholesky_whitened_rows``."""
+    return cholesky_whitened_rows(a, filters_last(b)).transpose(0, 2, 1)

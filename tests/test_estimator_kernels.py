@@ -8,7 +8,7 @@ import pytest
 
 from margsuit.estimator import FILTER_NAMES, make_bank
 from margsuit.estimator import smallmatrix as sm
-from margsuit.estimator.marins import PACKED_SIZE, STATE_SIZE, MarinsState
+from margsuit.estimator.marins import CHUNK, PACKED_SIZE, STATE_SIZE, MarinsState
 
 RATE = 100.0  # Hz
 
@@ -114,7 +114,7 @@ def test_packed_state_round_trips_through_get_and_set(name):
 
 
 def test_a_batch_larger_than_a_chunk_equals_small_groups_bitwise():
-    n, steps = 1100, 4  # more than two chunks of filters per call
+    n, steps = 2 * CHUNK + 100, 4  # more than two chunks of filters per call
     gyr, acc, mag = samples(steps, n, seed=5)
     whole, groups = make_bank("marins", n), make_bank("marins", n)
     rng = np.random.default_rng(9)
