@@ -36,7 +36,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.linalg import _umath_linalg
 
 from margsuit.estimator import quaternion_fit as fit
 from margsuit.estimator import smallmatrix as sm
@@ -803,7 +802,7 @@ class MarinsBank:
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a^-1 b for stacks (k, n, n), (k, n, m): the LAPACK kernel of np.linalg.solve, per filter,
     without the wrapper's checks (a is positive definite here)."""
-    return _umath_linalg.solve(a, b, signature="dd->d")
+    return sm.solve(a, b)
 
 
 RATE_DIAGONAL = slice(0, 17, 8)  # the rate diagonal of a flattened 7 x 7 matrix (a view)

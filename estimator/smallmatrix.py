@@ -12,7 +12,37 @@ one runs can depend on the layout.
 from __future__ import annotations
 
 import numpy as np
-from numpy.linalg import _umath_linalg
+
+try:  # LAPACK's kernels behind np.linalg, without the wrapper's checks (~3 us a call at small k)
+    from numpy.linalg import _umath_linalg as _lapack
+
+    _lapack.cholesky_lo(np.eye(2)[None], signature="d->d")
+    _lapack.solve(np.eye(2)[None], np.ones((1, 2, 1)), signature="dd->d")
+except Exception:  # a numpy whose private module differs: the public wrappers, same kernels
+    _lapack = None
+
+
+def cholesky_lower(a: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of each (n, n) matrix of a stack; NaN for one that is not SPD."""
+    if _lapack is not None:
+        return _lapack.cholesky_lo(a, signature="d->d")
+    try:
+        return np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        out = np.full_like(a, np.nan)
+        for i in range(a.shape[0]):
+            try:
+                out[i] = np.linalg.cholesky(a[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a^-1 b for stacks (k, n, n), (k, n, m)."""
+    if _lapack is not None:
+        return _lapack.solve(a, b, signature="dd->d")
+    return np.linalg.solve(a, b)
 
 
 def filters_last(a: np.ndarray) -> np.ndarray:
@@ -259,7 +289,7 @@ def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
     factorised by ``whiten_last`` instead, alone, so the others keep the result they would
     have had without it."""
     with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
-        lower = _umath_linalg.cholesky_lo(a, signature="d->d")
+        lower = cholesky_lower(a)
     y = forward_substitute_rows_last(filters_last(lower), b_last)  # (n, m, k)
     failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
     if np.logical_or.reduce(failed):

@@ -125,3 +125,24 @@ def test_a_batch_larger_than_a_chunk_equals_small_groups_bitwise():
         for group in np.array_split(order, 23):
             q1, rate1, trace1 = groups.update(group, gyr[i, group], acc[i, group], mag[i, group], dt[group], np.ones(len(group), bool))
             assert np.array_equal(q1, q[group]) and np.array_equal(rate1, rate[group]) and np.array_equal(trace1, trace[group])
+
+
+def test_the_public_numpy_fallback_gives_the_same_bits(monkeypatch):
+    """Without numpy's private LAPACK module the public wrappers run the same kernels."""
+    assert sm._lapack is not None  # this numpy has it: the comparison below means something
+    n, steps = 15, 60
+    gyr, acc, mag = samples(steps, n, seed=5)
+    idx = np.arange(n)
+
+    def run():
+        bank = make_bank("marins", n)
+        return [bank.update(idx, gyr[i], acc[i], mag[i], np.full(n, 1 / RATE), np.ones(n, dtype=bool))[0].copy()
+                for i in range(steps)]
+
+    private = run()
+    monkeypatch.setattr(sm, "_lapack", None)
+    public = run()
+    assert all(np.array_equal(a, b) for a, b in zip(private, public))
+    bad = np.stack([np.eye(3), -np.eye(3)])
+    lower = sm.cholesky_lower(bad)
+    assert np.array_equal(lower[0], np.eye(3)) and np.isnan(lower[1]).all()
