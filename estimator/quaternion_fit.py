@@ -101,7 +101,7 @@ def newton_step(q, body, earth, weights):
             basis_jacobian = rotation_jacobian(np.broadcast_to(basis[b], q.shape), body[:, m])  # (k, 3, 4)
             for i in range(3):
                 hessian[:, :, b] = hessian[:, :, b] - (weight * residuals[m][:, i])[:, None] * basis_jacobian[:, i, :]
-    step = sm.solve(hessian, gradient[:, :, None])[:, :, 0]
+    step = sm.solve_elimination(hessian, gradient[:, :, None])[:, :, 0]
     return sm.normalize_quaternion(q + step)
 
 

@@ -127,8 +127,9 @@ def solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return filters_first(x)
 
 
-def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve a x = b for a general (k, n, n), b (k, n, m): Gaussian elimination, row pivoting."""
+def solve_elimination(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve a x = b for a general (k, n, n), b (k, n, m): Gaussian elimination, row pivoting,
+    elementwise over the filters (the Newton fit's solver; ``solve`` is LAPACK's)."""
     a = np.array(a, dtype=float)
     b = np.array(b, dtype=float)
     k, n = a.shape[0], a.shape[1]

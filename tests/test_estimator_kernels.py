@@ -146,3 +146,13 @@ def test_the_public_numpy_fallback_gives_the_same_bits(monkeypatch):
     bad = np.stack([np.eye(3), -np.eye(3)])
     lower = sm.cholesky_lower(bad)
     assert np.array_equal(lower[0], np.eye(3)) and np.isnan(lower[1]).all()
+
+
+def test_solve_is_lapacks_solve():
+    """sm.solve is the LAPACK kernel of np.linalg.solve (the same bits), not the elementwise
+    elimination (which a later definition of the same name once shadowed it with)."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(50, 4, 4)) + 4.0 * np.eye(4)
+    b = rng.normal(size=(50, 4, 1))
+    assert np.array_equal(sm.solve(a, b), np.linalg.solve(a, b))
+    assert np.allclose(sm.solve_elimination(a, b), np.linalg.solve(a, b), rtol=0, atol=1e-12)
