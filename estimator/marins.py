@@ -270,8 +270,8 @@ def _exp_half(rotation: np.ndarray) -> np.ndarray:
     """exp([0, rotation / 2]) for rotation vectors (..., 3), rad: (..., 4)."""
     angle = np.sqrt(np.vecdot(rotation, rotation))
     half = 0.5 * angle
-    small = angle < 1e-9
-    if np.logical_or.reduce(small, axis=None):
+    if np.minimum.reduce(angle, axis=None) < 1e-9:
+        small = angle < 1e-9
         scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     else:
         scale = np.sin(half) / angle
@@ -339,6 +339,7 @@ class _Scratch:
         self.field_deviations = np.empty((k, 2))
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
+        self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
         self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
         self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
@@ -640,7 +641,7 @@ class MarinsBank:
         acc_norm = norms[:, 0]
         body = vectors / norms[:, :, None]  # [up, field direction] in the sensor frame
         if p.estimate_magnetic_reference:
-            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap, at_rest)
+            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
 
         # --- measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking) ---
         mag_weight = mag_usable * p.magnetometer_weight
@@ -714,9 +715,10 @@ class MarinsBank:
         np.subtract(heading, inclination, out=coefficients[:, 1])
         coefficients *= 0.25
         noise = np.matmul((basis * coefficients[:, :, None]).transpose(0, 2, 1), basis)  # R, (k, 7, 7)
-        flat = noise.reshape(k, STATE_SIZE * STATE_SIZE)
-        flat[:, RATE_DIAGONAL] += p.gyroscope_noise**2
-        flat[:, QUATERNION_DIAGONAL] += np.multiply(0.25, inclination)[..., None]
+        diagonal = w.noise_diagonal  # [gyroscope_noise^2 x3, 1/4 inclination x4]
+        diagonal[:, :3] = p.gyroscope_noise**2
+        np.multiply(0.25, inclination[..., None] if np.ndim(inclination) else inclination, out=diagonal[:, 3:])
+        noise.reshape(k, STATE_SIZE * STATE_SIZE)[:, :: STATE_SIZE + 1] += diagonal
         np.add(covariance, noise, out=out)
 
     def _update_bias(self, v: _Views, w: _Scratch, inputs, dt, fading):
@@ -761,9 +763,9 @@ class MarinsBank:
         deviations[:, 0] -= 1.0
         np.subtract(dip, s.magnetic_dip, out=deviations[:, 1])
         far = np.abs(deviations) > self._field_tolerances
-        if gap is not None:
+        if gap is not None:  # None: no gap in this call
             far[:, 1] &= ~gap
-        far = far[:, 0] | far[:, 1]
+        far = np.logical_or.reduce(far, axis=1)
         disturbed = mag_usable & far
         # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
         calm = at_rest if at_rest is not None else np.abs(acc_norm - p.gravity) < 0.5
