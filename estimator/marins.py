@@ -361,6 +361,8 @@ class MarinsBank:
         self._packed = empty.pack()
         self._initialised = empty.initialised
         self._workspaces: dict[int, tuple[np.ndarray, _Views, _Scratch]] = {}
+        self._ranges: dict[tuple[int, int], tuple[np.ndarray, _Views]] = {}  # views of contiguous slots
+        self._slots = np.arange(n)
         self._coefficients = MarinsCoefficients.of(params)
         # |strength / reference - 1|, |dip - reference| beyond which the field is disturbed (inf: never)
         self._field_tolerances = np.array([t if t > 0.0 else np.inf for t in (params.magnetic_norm_tolerance, params.magnetic_dip_tolerance)])
@@ -423,10 +425,24 @@ class MarinsBank:
         return q_out, rate_out, trace_out
 
     def _track(self, idx, part, views, scratch, inputs, dt, mag_usable):
-        """The steady state for up to CHUNK filters: one take, the step in a reused workspace, one put."""
-        self._packed.take(idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
-        self._step(views, scratch, inputs, dt, mag_usable)
-        self._packed[idx] = part
+        """The steady state for up to CHUNK filters: one take, the step in a reused workspace, one
+        put; slots a, a+1, ..., b-1 in order are stepped in place in a view of the packed state
+        (the same arithmetic on rows of the same strides: the same bits)."""
+        k = idx.shape[0]
+        first = int(idx[0])
+        if 0 <= first <= self.n - k and np.logical_and.reduce(idx == self._slots[first : first + k]):
+            key = (first, k)
+            if key not in self._ranges:
+                if len(self._ranges) > 64:
+                    self._ranges.clear()
+                view = self._packed[first : first + k]
+                self._ranges[key] = view, _Views(view, views.state.initialised)
+            part, views = self._ranges[key]
+            self._step(views, scratch, inputs, dt, mag_usable)
+        else:
+            self._packed.take(idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
+            self._step(views, scratch, inputs, dt, mag_usable)
+            self._packed[idx] = part
         x = part[:, :STATE_SIZE].copy()
         return x[:, 3:], x[:, :3], np.vecdot(part[:, TRACE_COLUMNS], ONES_7)
 
@@ -448,7 +464,9 @@ class MarinsBank:
             if len(self._workspaces) > 64:
                 self._workspaces.clear()
             part = np.empty((k, PACKED_SIZE))
-            self._workspaces[k] = part, _Views(part, np.ones(k, dtype=bool)), _Scratch(k), np.empty((k, 3, 3))
+            scratch = _Scratch(k)
+            scratch.noise_diagonal[:, :3] = self.params.gyroscope_noise**2
+            self._workspaces[k] = part, _Views(part, np.ones(k, dtype=bool)), scratch, np.empty((k, 3, 3))
         return self._workspaces[k]
 
     def reset(self, idx) -> None:
@@ -466,6 +484,7 @@ class MarinsBank:
             raise ValueError(f"state is for {state.x.shape[0]} filters, this bank has {self.n}")
         self._packed = state.pack()
         self._initialised = np.array(state.initialised, dtype=bool)
+        self._ranges.clear()  # views of the previous array
 
     # steps: each writes its filters' state in place --------------------------------------------
 
@@ -702,6 +721,8 @@ class MarinsBank:
                 inclination = inclination * (1.0 + np.square(excess / p.acceleration_tolerance))
             if p.acceleration_gate > 0.0:
                 inclination = np.where(np.abs(excess) > p.acceleration_gate, LARGE_DEVIATION**2, inclination)
+        else:
+            inclination = np.full(k, inclination)
         heading = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
         # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + 1/4 inclination_noise^2 q q^T
         # (radial: tiny, the fit and the prediction are both unit), Xi = [e_x q, e_y q, e_z q].
@@ -715,9 +736,8 @@ class MarinsBank:
         np.subtract(heading, inclination, out=coefficients[:, 1])
         coefficients *= 0.25
         noise = np.matmul((basis * coefficients[:, :, None]).transpose(0, 2, 1), basis)  # R, (k, 7, 7)
-        diagonal = w.noise_diagonal  # [gyroscope_noise^2 x3, 1/4 inclination x4]
-        diagonal[:, :3] = p.gyroscope_noise**2
-        np.multiply(0.25, inclination[..., None] if np.ndim(inclination) else inclination, out=diagonal[:, 3:])
+        diagonal = w.noise_diagonal  # [gyroscope_noise^2 x3 (set with the scratch), 1/4 inclination x4]
+        np.multiply(0.25, inclination[:, None], out=diagonal[:, 3:])
         noise.reshape(k, STATE_SIZE * STATE_SIZE)[:, :: STATE_SIZE + 1] += diagonal
         np.add(covariance, noise, out=out)
 

@@ -45,6 +45,11 @@ def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
+# without the invalid-value warning of a failed factorisation (errstate as a decorator: ~1 us less
+# a call than the with-statement)
+_cholesky_lower_quiet = np.errstate(invalid="ignore")(cholesky_lower)
+
+
 def filters_last(a: np.ndarray) -> np.ndarray:
     """(k, n, m) -> contiguous (n, m, k): each entry of all filters is one contiguous vector."""
     return np.ascontiguousarray(a.transpose(*range(1, a.ndim), 0))
@@ -289,8 +294,7 @@ def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
     Contiguous (k, m, n). A filter whose a is not positive definite (or not finite) is
     factorised by ``whiten_last`` instead, alone, so the others keep the result they would
     have had without it."""
-    with np.errstate(invalid="ignore"):  # a failed factorisation is NaN, handled below
-        lower = cholesky_lower(a)
+    lower = _cholesky_lower_quiet(a)  # a failed factorisation is NaN, handled below
     y = forward_substitute_rows_last(filters_last(lower), b_last)  # (n, m, k)
     failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
     if np.logical_or.reduce(failed):

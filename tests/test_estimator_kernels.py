@@ -156,3 +156,25 @@ def test_solve_is_lapacks_solve():
     b = rng.normal(size=(50, 4, 1))
     assert np.array_equal(sm.solve(a, b), np.linalg.solve(a, b))
     assert np.allclose(sm.solve_elimination(a, b), np.linalg.solve(a, b), rtol=0, atol=1e-12)
+
+
+def test_contiguous_slots_step_in_place_and_follow_set_state():
+    """Slots a..b-1 in order are stepped in a view of the packed state (no take/put); after
+    set_state the views are of the new state, and the result equals the take/put path bitwise."""
+    n, steps = 6, 12
+    gyr, acc, mag = samples(steps, n, seed=2)
+    in_place, gathered = make_bank("marins", n), make_bank("marins", n)
+    run = np.arange(1, 5)  # contiguous, in order: the view path
+    shuffled = np.array([2, 1, 4, 3])  # the same filters through take/put
+    order = np.argsort(shuffled)  # rows of ``shuffled`` in the order of ``run``
+    for i in range(steps):
+        if i == 6:  # a new state in both: cached views must not write the old array
+            state = in_place.get_state()
+            state.x[:, 3:] = [1.0, 0.0, 0.0, 0.0]
+            in_place.set_state(state)
+            gathered.set_state(state)
+        a = in_place.update(run, gyr[i, run], acc[i, run], mag[i, run], np.full(4, 1 / RATE), np.ones(4, bool))
+        b = gathered.update(shuffled, gyr[i, shuffled], acc[i, shuffled], mag[i, shuffled], np.full(4, 1 / RATE), np.ones(4, bool))
+        assert all(np.array_equal(x, y[order]) for x, y in zip(a, b))
+    assert np.array_equal(in_place.get_state().pack(), gathered.get_state().pack(), equal_nan=True)  # NaN: field unknown
+    assert np.array_equal(in_place.get_state().x[[0, 5]], MarinsState.empty(2, in_place.params).x)  # untouched slots
