@@ -344,6 +344,7 @@ class _Scratch:
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
         self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
+        self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
 
 
 class MarinsBank:
@@ -585,8 +586,9 @@ class MarinsBank:
         s = v.state
         k = dt.shape[0]
         gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
-        dt = dt + s.skipped_time
-        s.skipped_time[:] = 0.0
+        if np.logical_or.reduce(s.skipped_time):  # time of NaN samples since the last one used
+            dt = dt + s.skipped_time
+            s.skipped_time[:] = 0.0
         dt_column = dt[:, None]
         # 1 - e^(dt c) of every first-order process at once: [rate decay, its square, acceleration
         # low-pass, rest filter, bias average]
@@ -605,7 +607,8 @@ class MarinsBank:
         pairs = 2 if lowpass else 1
         rotation = w.rotation[:, :pairs]
         np.multiply(v.rate, dt_column, out=rotation[:, 0])
-        corrected = gyr - s.gyroscope_bias  # the rate measurement of the update
+        measured = w.measured  # z = [rate, quaternion] of the update
+        corrected = np.subtract(gyr, s.gyroscope_bias, out=measured[:, :3])  # the rate measurement
         if lowpass:
             np.multiply(corrected, dt_column, out=rotation[:, 1])
         if p.exact_integration:
@@ -681,9 +684,11 @@ class MarinsBank:
                 scale = np.maximum(np.abs(alignment), 0.1)
                 if p.keep_hemisphere:
                     scale = np.copysign(scale, alignment)
-                q_measured /= scale[:, None]
+                np.divide(q_measured, scale[:, None], out=measured[:, 3:])
             else:
-                q_measured = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
+                measured[:, 3:] = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
+        else:
+            measured[:, 3:] = q_measured
 
         # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
         # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
@@ -691,8 +696,7 @@ class MarinsBank:
         self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, noisy)
         right = w.right_last  # [P-, z - x-] filters-last (7, 8, k)
         right[:, :STATE_SIZE] = covariance.transpose(1, 2, 0)
-        np.subtract(corrected.T, rate_predicted.T, out=right[:3, STATE_SIZE])
-        np.subtract(q_measured.T, q_predicted.T, out=right[3:, STATE_SIZE])
+        np.subtract(measured.T, x_predicted.T, out=right[:, STATE_SIZE])
         whitened = sm.cholesky_whitened_rows(noisy, right)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
