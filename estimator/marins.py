@@ -19,9 +19,11 @@ only turns heading); the accelerometer low-passed in the gyro's non-rotating fra
 acceleration averages out) with its noise raised by | |acc| - g |; magnetic disturbances rejected
 by strength and dip; gyroscope bias averaged at rest; a long tau; gaps restart the fit.
 
-Cost per call (the worker pool calls with 8..60 filters; at that size every numpy call costs
-about the same, so the step is written to make few): the state is packed, one row of
-PACKED_SIZE floats per filter, taken and put back once per call; the quaternion algebra is
+Cost per call (the worker pool calls with 8..60 filters; at that size a numpy call costs its
+overhead, about 0.5 us on contiguous operands of one shape and 1.3-2.7 us on strided, broadcast
+or transposed ones, so the step is written to make few): the state is packed, one row of
+PACKED_SIZE floats per filter, taken and put back once per call (stepped in place in a view
+when the call's slots are a contiguous run in order); the quaternion algebra is
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
 (one numpy call for all filters, the same kernel for each filter whatever their number); the
 exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
