@@ -19,9 +19,11 @@ only turns heading); the accelerometer low-passed in the gyro's non-rotating fra
 acceleration averages out) with its noise raised by | |acc| - g |; magnetic disturbances rejected
 by strength and dip; gyroscope bias averaged at rest; a long tau; gaps restart the fit.
 
-Cost per call (the worker pool calls with 8..60 filters; at that size every numpy call costs
-about the same, so the step is written to make few): the state is packed, one row of
-PACKED_SIZE floats per filter, taken and put back once per call; the quaternion algebra is
+Cost per call (the worker pool calls with 8..60 filters; at that size a numpy call costs its
+overhead, about 0.5 us on contiguous operands of one shape and 1.3-2.7 us on strided, broadcast
+or transposed ones, so the step is written to make few): the state is packed, one row of
+PACKED_SIZE floats per filter, taken and put back once per call (stepped in place in a view
+when the call's slots are a contiguous run in order); the quaternion algebra is
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
 (one numpy call for all filters, the same kernel for each filter whatever their number); the
 exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
@@ -270,8 +272,8 @@ def _exp_half(rotation: np.ndarray) -> np.ndarray:
     """exp([0, rotation / 2]) for rotation vectors (..., 3), rad: (..., 4)."""
     angle = np.sqrt(np.vecdot(rotation, rotation))
     half = 0.5 * angle
-    small = angle < 1e-9
-    if np.logical_or.reduce(small, axis=None):
+    if np.minimum.reduce(angle, axis=None) < 1e-9:
+        small = angle < 1e-9
         scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     else:
         scale = np.sin(half) / angle
@@ -339,10 +341,12 @@ class _Scratch:
         self.field_deviations = np.empty((k, 2))
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
+        self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
         self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
         self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
+        self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
 
 
 class MarinsBank:
@@ -360,6 +364,8 @@ class MarinsBank:
         self._packed = empty.pack()
         self._initialised = empty.initialised
         self._workspaces: dict[int, tuple[np.ndarray, _Views, _Scratch]] = {}
+        self._ranges: dict[tuple[int, int], tuple[np.ndarray, _Views]] = {}  # views of contiguous slots
+        self._slots = np.arange(n)
         self._coefficients = MarinsCoefficients.of(params)
         # |strength / reference - 1|, |dip - reference| beyond which the field is disturbed (inf: never)
         self._field_tolerances = np.array([t if t > 0.0 else np.inf for t in (params.magnetic_norm_tolerance, params.magnetic_dip_tolerance)])
@@ -422,10 +428,24 @@ class MarinsBank:
         return q_out, rate_out, trace_out
 
     def _track(self, idx, part, views, scratch, inputs, dt, mag_usable):
-        """The steady state for up to CHUNK filters: one take, the step in a reused workspace, one put."""
-        self._packed.take(idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
-        self._step(views, scratch, inputs, dt, mag_usable)
-        self._packed[idx] = part
+        """The steady state for up to CHUNK filters: one take, the step in a reused workspace, one
+        put; slots a, a+1, ..., b-1 in order are stepped in place in a view of the packed state
+        (the same arithmetic on rows of the same strides: the same bits)."""
+        k = idx.shape[0]
+        first = int(idx[0])
+        if 0 <= first <= self.n - k and np.logical_and.reduce(idx == self._slots[first : first + k]):
+            key = (first, k)
+            if key not in self._ranges:
+                if len(self._ranges) > 64:
+                    self._ranges.clear()
+                view = self._packed[first : first + k]
+                self._ranges[key] = view, _Views(view, views.state.initialised)
+            part, views = self._ranges[key]
+            self._step(views, scratch, inputs, dt, mag_usable)
+        else:
+            self._packed.take(idx, axis=0, out=part, mode="wrap")  # idx is checked by the caller
+            self._step(views, scratch, inputs, dt, mag_usable)
+            self._packed[idx] = part
         x = part[:, :STATE_SIZE].copy()
         return x[:, 3:], x[:, :3], np.vecdot(part[:, TRACE_COLUMNS], ONES_7)
 
@@ -447,7 +467,9 @@ class MarinsBank:
             if len(self._workspaces) > 64:
                 self._workspaces.clear()
             part = np.empty((k, PACKED_SIZE))
-            self._workspaces[k] = part, _Views(part, np.ones(k, dtype=bool)), _Scratch(k), np.empty((k, 3, 3))
+            scratch = _Scratch(k)
+            scratch.noise_diagonal[:, :3] = self.params.gyroscope_noise**2
+            self._workspaces[k] = part, _Views(part, np.ones(k, dtype=bool)), scratch, np.empty((k, 3, 3))
         return self._workspaces[k]
 
     def reset(self, idx) -> None:
@@ -465,6 +487,7 @@ class MarinsBank:
             raise ValueError(f"state is for {state.x.shape[0]} filters, this bank has {self.n}")
         self._packed = state.pack()
         self._initialised = np.array(state.initialised, dtype=bool)
+        self._ranges.clear()  # views of the previous array
 
     # steps: each writes its filters' state in place --------------------------------------------
 
@@ -565,8 +588,9 @@ class MarinsBank:
         s = v.state
         k = dt.shape[0]
         gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
-        dt = dt + s.skipped_time
-        s.skipped_time[:] = 0.0
+        if np.logical_or.reduce(s.skipped_time):  # time of NaN samples since the last one used
+            dt = dt + s.skipped_time
+            s.skipped_time[:] = 0.0
         dt_column = dt[:, None]
         # 1 - e^(dt c) of every first-order process at once: [rate decay, its square, acceleration
         # low-pass, rest filter, bias average]
@@ -585,7 +609,8 @@ class MarinsBank:
         pairs = 2 if lowpass else 1
         rotation = w.rotation[:, :pairs]
         np.multiply(v.rate, dt_column, out=rotation[:, 0])
-        corrected = gyr - s.gyroscope_bias  # the rate measurement of the update
+        measured = w.measured  # z = [rate, quaternion] of the update
+        corrected = np.subtract(gyr, s.gyroscope_bias, out=measured[:, :3])  # the rate measurement
         if lowpass:
             np.multiply(corrected, dt_column, out=rotation[:, 1])
         if p.exact_integration:
@@ -640,7 +665,7 @@ class MarinsBank:
         acc_norm = norms[:, 0]
         body = vectors / norms[:, :, None]  # [up, field direction] in the sensor frame
         if p.estimate_magnetic_reference:
-            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap, at_rest)
+            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
 
         # --- measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking) ---
         mag_weight = mag_usable * p.magnetometer_weight
@@ -661,9 +686,11 @@ class MarinsBank:
                 scale = np.maximum(np.abs(alignment), 0.1)
                 if p.keep_hemisphere:
                     scale = np.copysign(scale, alignment)
-                q_measured /= scale[:, None]
+                np.divide(q_measured, scale[:, None], out=measured[:, 3:])
             else:
-                q_measured = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
+                measured[:, 3:] = np.where((alignment < 0.0)[:, None], -q_measured, q_measured)
+        else:
+            measured[:, 3:] = q_measured
 
         # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
         # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
@@ -671,8 +698,7 @@ class MarinsBank:
         self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, noisy)
         right = w.right_last  # [P-, z - x-] filters-last (7, 8, k)
         right[:, :STATE_SIZE] = covariance.transpose(1, 2, 0)
-        np.subtract(corrected.T, rate_predicted.T, out=right[:3, STATE_SIZE])
-        np.subtract(q_measured.T, q_predicted.T, out=right[3:, STATE_SIZE])
+        np.subtract(measured.T, x_predicted.T, out=right[:, STATE_SIZE])
         whitened = sm.cholesky_whitened_rows(noisy, right)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
@@ -701,6 +727,8 @@ class MarinsBank:
                 inclination = inclination * (1.0 + np.square(excess / p.acceleration_tolerance))
             if p.acceleration_gate > 0.0:
                 inclination = np.where(np.abs(excess) > p.acceleration_gate, LARGE_DEVIATION**2, inclination)
+        else:
+            inclination = np.full(k, inclination)
         heading = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
         # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + 1/4 inclination_noise^2 q q^T
         # (radial: tiny, the fit and the prediction are both unit), Xi = [e_x q, e_y q, e_z q].
@@ -714,9 +742,9 @@ class MarinsBank:
         np.subtract(heading, inclination, out=coefficients[:, 1])
         coefficients *= 0.25
         noise = np.matmul((basis * coefficients[:, :, None]).transpose(0, 2, 1), basis)  # R, (k, 7, 7)
-        flat = noise.reshape(k, STATE_SIZE * STATE_SIZE)
-        flat[:, RATE_DIAGONAL] += p.gyroscope_noise**2
-        flat[:, QUATERNION_DIAGONAL] += np.multiply(0.25, inclination)[..., None]
+        diagonal = w.noise_diagonal  # [gyroscope_noise^2 x3 (set with the scratch), 1/4 inclination x4]
+        np.multiply(0.25, inclination[:, None], out=diagonal[:, 3:])
+        noise.reshape(k, STATE_SIZE * STATE_SIZE)[:, :: STATE_SIZE + 1] += diagonal
         np.add(covariance, noise, out=out)
 
     def _update_bias(self, v: _Views, w: _Scratch, inputs, dt, fading):
@@ -761,9 +789,9 @@ class MarinsBank:
         deviations[:, 0] -= 1.0
         np.subtract(dip, s.magnetic_dip, out=deviations[:, 1])
         far = np.abs(deviations) > self._field_tolerances
-        if gap is not None:
+        if gap is not None:  # None: no gap in this call
             far[:, 1] &= ~gap
-        far = far[:, 0] | far[:, 1]
+        far = np.logical_or.reduce(far, axis=1)
         disturbed = mag_usable & far
         # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
         calm = at_rest if at_rest is not None else np.abs(acc_norm - p.gravity) < 0.5
