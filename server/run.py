@@ -122,7 +122,7 @@ class RunConfig:
 def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop, ready, verbose: bool,
            policy: str = "normal") -> None:
     """Entry of every stage process: Ctrl-C and SIGTERM go to the parent, which stops us in order."""
-    scheduling.apply(policy)  # before any thread is started, so that all of them inherit it
+    got = scheduling.apply(policy)  # before any thread is started, so that all of them inherit it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _keep_collections_short()
@@ -131,6 +131,8 @@ def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop,
         format=f"%(asctime)s %(levelname)s {name}: %(message)s",
         datefmt="%H:%M:%S",
     )
+    if got != policy:
+        logging.getLogger(f"margsuit.{name}").warning("%s: asked for %s scheduling, runs at %s", name, policy, got)
     try:
         target(stop=stop, ready=ready, **kwargs)
     except Exception:

@@ -64,8 +64,8 @@ def apply(policy: str, reset_on_fork: bool = False) -> str:
     flags = os.SCHED_RESET_ON_FORK if reset_on_fork else 0
     try:
         os.sched_setscheduler(0, os.SCHED_RR | flags, os.sched_param(RT_PRIORITY))
-    except OSError:
-        return "normal"
+    except OSError as error:
+        return f"normal ({error.strerror})"
     return "realtime"
 
 
