@@ -16,7 +16,7 @@ import struct
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import zstandard
@@ -53,8 +53,7 @@ def is_control_key(key: str) -> bool:
     return key.startswith("margsuit/@control/")
 
 
-@dataclass(frozen=True)
-class RecordedMessage:
+class RecordedMessage(NamedTuple):
     """One message of a recording: its topic (the Zenoh key for margsuit channels) and bytes."""
 
     topic: str
@@ -115,40 +114,45 @@ class McapFile:
 
     # -- scanning ------------------------------------------------------------------------
 
-    def _records(self, offset: int, progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
-        """(offset, record) from ``offset`` on, chunks broken up; stops at a cut record."""
-        self._file.seek(offset)
+    def _top_level(self, offset: int, progress: Callable[[int], None] | None) -> Iterator[tuple[int, int, bytes]]:
+        """(offset, opcode, body) of every whole record from ``offset`` on; stops at a cut record or the footer."""
+        file, size = self._file, self.size
+        file.seek(offset)
         while True:
-            head = self._file.read(_RECORD_HEAD.size)
+            head = file.read(_RECORD_HEAD.size)
             if len(head) < _RECORD_HEAD.size:
                 return
             opcode, length = _RECORD_HEAD.unpack(head)
-            if length > self.size - offset - _RECORD_HEAD.size:
+            if length > size - offset - _RECORD_HEAD.size:
                 return  # cut short inside this record
-            body = self._file.read(length)
+            body = file.read(length)
             record_offset = offset
             offset += _RECORD_HEAD.size + length
             if progress is not None:
                 progress(offset)
-            try:
-                parsed = _parse(opcode, body)
-            except (McapError, struct.error, EOFError, ValueError) as error:
-                if opcode == Opcode.CHUNK:
-                    return  # a chunk that does not decompress: treat as the cut
-                raise UserError(f"{self.path}: damaged record at byte {record_offset}: {error}") from None
-            if parsed is None:
-                continue
-            if isinstance(parsed, Chunk):
-                try:
-                    data = _decompress(parsed)
-                except Exception:  # noqa: BLE001 - any decompression or CRC failure ends the data
-                    return
-                yield record_offset, parsed
-                yield from ((record_offset, record) for record in _chunk_records(data))
-            else:
-                yield record_offset, parsed
+            yield record_offset, opcode, body
             if opcode == Opcode.FOOTER:
                 return
+
+    def _parse_or_fail(self, opcode: int, body: bytes, record_offset: int) -> Any:
+        try:
+            return _parse(opcode, body)
+        except (McapError, struct.error, EOFError, ValueError) as error:
+            raise UserError(f"{self.path}: damaged record at byte {record_offset}: {error}") from None
+
+    def _records(self, offset: int, progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
+        """(offset, record) from ``offset`` on, chunks broken up; stops at a cut record."""
+        for record_offset, opcode, body in self._top_level(offset, progress):
+            if opcode == Opcode.CHUNK:
+                data = _open_chunk(body)
+                if data is None:
+                    return  # a chunk that does not decompress: treat as the cut
+                yield record_offset, data[0]
+                yield from ((record_offset, record) for record in _chunk_records(data[1]))
+                continue
+            if opcode not in _WANTED_RECORDS:
+                continue
+            yield record_offset, self._parse_or_fail(opcode, body, record_offset)
 
     def records(self, progress: Callable[[int], None] | None = None) -> Iterator[Any]:
         """Every readable record from the start (Schema, Channel, Message, Metadata), chunks opened."""
@@ -156,31 +160,73 @@ class McapFile:
             if not isinstance(record, (Chunk, _Footer)):
                 yield record
 
+    def _remember(self, record: Any, contents: Contents) -> None:
+        if isinstance(record, Schema):
+            contents.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            contents.channels[record.id] = record
+
     def scan(self, progress: Callable[[int], None] | None = None) -> Contents:
         """Read every record once: schemas, channels, metadata, chunk marks, message count."""
         contents = Contents()
         valid = len(MAGIC)
-        for offset, record in self._records(len(MAGIC), progress):
-            if isinstance(record, Chunk):
-                contents.chunks.append(ChunkMark(offset, record.message_start_time, record.message_end_time))
-            elif isinstance(record, Schema):
-                contents.schemas[record.id] = record
-            elif isinstance(record, Channel):
-                contents.channels[record.id] = record
-            elif isinstance(record, Metadata):
-                contents.metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Message):
+        first: int | None = None
+        last: int | None = None
+        for record_offset, opcode, body in self._top_level(len(MAGIC), progress):
+            if opcode == Opcode.CHUNK:
+                opened = _open_chunk(body)
+                if opened is None:
+                    break
+                chunk, data = opened
+                contents.chunks.append(ChunkMark(record_offset, chunk.message_start_time, chunk.message_end_time))
+                count, chunk_first, chunk_last = _scan_chunk(data, lambda record: self._remember(record, contents))
+                contents.message_count += count
+                if count:
+                    first = chunk_first if first is None else min(first, chunk_first)
+                    last = chunk_last if last is None else max(last, chunk_last)
+            elif opcode == Opcode.MESSAGE:
+                record = self._parse_or_fail(opcode, body, record_offset)
                 contents.message_count += 1
-                if contents.start_time is None or record.log_time < contents.start_time:
-                    contents.start_time = record.log_time
-                if contents.end_time is None or record.log_time > contents.end_time:
-                    contents.end_time = record.log_time
-            elif _is_footer(record):
+                first = record.log_time if first is None else min(first, record.log_time)
+                last = record.log_time if last is None else max(last, record.log_time)
+            elif opcode == Opcode.METADATA:
+                record = self._parse_or_fail(opcode, body, record_offset)
+                contents.metadata[record.name] = dict(record.metadata)
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._remember(self._parse_or_fail(opcode, body, record_offset), contents)
+            elif opcode == Opcode.FOOTER:
                 contents.complete = True
-            valid = max(valid, self._file.tell())
+            else:
+                continue  # header, indexes, statistics, summary: not needed to read the data
+            valid = record_offset + _RECORD_HEAD.size + len(body)
+        contents.start_time, contents.end_time = first, last
         contents.valid_bytes = valid
         self.contents = contents
         return contents
+
+    def batches(
+        self, offset: int | None = None, progress: Callable[[int], None] | None = None
+    ) -> Iterator[list[tuple[int, int, int, bytes]]]:
+        """The messages from ``offset`` (a ChunkMark offset; default the start) as lists of
+        (channel id, log_time, publish_time, data), one list per chunk, in file order.
+
+        Channels and schemas met on the way are added to ``contents`` (a scan has seen them all).
+        """
+        remember = lambda record: self._remember(record, self.contents)  # noqa: E731
+        for record_offset, opcode, body in self._top_level(len(MAGIC) if offset is None else offset, progress):
+            if opcode == Opcode.CHUNK:
+                opened = _open_chunk(body)
+                if opened is None:
+                    return
+                batch: list[tuple[int, int, int, bytes]] = []
+                _chunk_messages(opened[1], batch.append, remember)
+                if batch:
+                    yield batch
+            elif opcode == Opcode.MESSAGE:
+                record = self._parse_or_fail(opcode, body, record_offset)
+                yield [(record.channel_id, record.log_time, record.publish_time, record.data)]
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                remember(self._parse_or_fail(opcode, body, record_offset))
 
     def messages(
         self,
@@ -189,36 +235,83 @@ class McapFile:
         progress: Callable[[int], None] | None = None,
     ) -> Iterator[RecordedMessage]:
         """Messages in file order from ``offset`` (a ChunkMark offset; default the start)."""
-        schemas = dict(self.contents.schemas)
-        channels = dict(self.contents.channels)
-        wanted: dict[int, bool] = {}
-        for _offset, record in self._records(len(MAGIC) if offset is None else offset, progress):
-            if isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is None:
-                    continue
-                keep = wanted.get(record.channel_id)
-                if keep is None:
-                    keep = wanted[record.channel_id] = topics is None or topics(channel.topic)
-                if not keep:
-                    continue
-                schema = schemas.get(channel.schema_id)
-                yield RecordedMessage(
-                    channel.topic,
-                    channel.message_encoding,
-                    schema.name if schema is not None else "",
-                    record.log_time,
-                    record.publish_time,
-                    record.data,
-                )
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-                wanted.pop(record.id, None)
+        channels = self.contents.channels
+        schemas = self.contents.schemas
+        heads: dict[int, tuple[str, str, str] | None] = {}  # channel id -> (topic, encoding, schema name), None: not wanted
+        for batch in self.batches(offset, progress):
+            for channel_id, log_time, publish_time, data in batch:
+                head = heads.get(channel_id, _UNKNOWN)
+                if head is _UNKNOWN:
+                    channel = channels.get(channel_id)
+                    if channel is None:
+                        continue  # not (yet) defined: skipped, as a reader must
+                    schema = schemas.get(channel.schema_id)
+                    wanted = topics is None or topics(channel.topic)
+                    head = (channel.topic, channel.message_encoding, schema.name if schema is not None else "") if wanted else None
+                    heads[channel_id] = head
+                if head is not None:
+                    yield RecordedMessage(head[0], head[1], head[2], log_time, publish_time, data)
 
 
+_UNKNOWN = object()
+_WANTED_RECORDS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA, Opcode.FOOTER})
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
+_MESSAGE_RECORD = struct.Struct("<QHIQQ")  # a message record after its opcode: length, channel, sequence, times
+_LENGTH = struct.Struct("<Q")
+_MESSAGE_OPCODE = int(Opcode.MESSAGE)
+_SCHEMA_OR_CHANNEL = (int(Opcode.SCHEMA), int(Opcode.CHANNEL))
+
+
+def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
+    """The chunk record and its decompressed records; None when it is damaged."""
+    try:
+        chunk = _parse(Opcode.CHUNK, body)
+        return chunk, _decompress(chunk)
+    except Exception:  # noqa: BLE001 - any parse, decompression or CRC failure ends the data
+        return None
+
+
+def _chunk_messages(data: bytes, add: Callable[[tuple[int, int, int, bytes]], None], remember: Callable[[Any], None]) -> None:
+    """``add((channel id, log_time, publish_time, data))`` for every message of a decompressed chunk;
+    ``remember(record)`` for its schemas and channels. One struct unpack per message, no record objects."""
+    unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
+    head, message_head = _RECORD_HEAD.size, _RECORD_HEAD.size + _MESSAGE_HEAD.size
+    position, end = 0, len(data)
+    while position + head <= end:
+        opcode = data[position]
+        if opcode == _MESSAGE_OPCODE:
+            length, channel_id, _sequence, log_time, publish_time = unpack_message(data, position + 1)
+            body_end = position + head + length
+            add((channel_id, log_time, publish_time, data[position + message_head : body_end]))
+        else:
+            (length,) = unpack_length(data, position + 1)
+            body_end = position + head + length
+            if opcode in _SCHEMA_OR_CHANNEL:
+                remember(_parse(opcode, data[position + head : body_end]))
+        position = body_end
+
+
+def _scan_chunk(data: bytes, remember: Callable[[Any], None]) -> tuple[int, int, int]:
+    """(message count, first and last log_time) of a decompressed chunk, message heads only."""
+    unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
+    head = _RECORD_HEAD.size
+    position, end = 0, len(data)
+    count, first, last = 0, 2**64, -1
+    while position + head <= end:
+        opcode = data[position]
+        if opcode == _MESSAGE_OPCODE:
+            length, _channel, _sequence, log_time, _publish = unpack_message(data, position + 1)
+            count += 1
+            if log_time < first:
+                first = log_time
+            if log_time > last:
+                last = log_time
+        else:
+            (length,) = unpack_length(data, position + 1)
+            if opcode in _SCHEMA_OR_CHANNEL:
+                remember(_parse(opcode, data[position + head : position + head + length]))
+        position += head + length
+    return count, first, last
 
 
 def _decompress(chunk: Chunk) -> bytes:
@@ -279,10 +372,6 @@ def _parse(opcode: int, body: bytes) -> Any:
 
 class _Footer:
     pass
-
-
-def _is_footer(record: Any) -> bool:
-    return isinstance(record, _Footer)
 
 
 def open_recording(path: str | os.PathLike, progress: Callable[[int], None] | None = None) -> McapFile:
