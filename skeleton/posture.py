@@ -185,3 +185,23 @@ def compute_posture(
         positions = forward_kinematics_matrices(body, R_E_B, body.reference_root if root is None else root)
     angles = {name: float(value) for name, value in _angles_from_matrices(R_E_B).items()}
     return Posture(q_E_B=q_E_B, positions=positions, angles=angles)
+
+
+def compute_postures(
+    body: BodyModel, calibration: Calibration, q_E_S: np.ndarray, present: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``compute_posture`` (standing root, no foot contact) for T frames in one pass.
+
+    q_E_S (T, 15, 4) and present (T, 15) give q_E_B (T, 15, 4), positions (T, 15, 3) in m and
+    the joint angles (T, 12) in degrees, columns in ANGLE_NAMES order; frame t equals
+    ``compute_posture(body, calibration, q_E_S[t], present[t])``.
+    """
+    q_E_S = np.asarray(q_E_S, dtype=float)
+    present = np.asarray(present, dtype=bool)
+    q_E_S = np.where(present[..., None], q_E_S, quaternion.IDENTITY)
+    q_E_B = segment_orientations(calibration, q_E_S, present)
+    q_E_B /= np.linalg.norm(q_E_B, axis=-1, keepdims=True)
+    R_E_B = quaternion.to_matrix_unit(q_E_B)
+    positions = forward_kinematics_matrices(body, R_E_B, body.reference_root)
+    angles = _angles_from_matrices(R_E_B)
+    return q_E_B, positions, np.stack([angles[name] for name in ANGLE_NAMES], axis=-1)
