@@ -7,14 +7,23 @@ of a hub frame or simulator step share t, as in the pose service); a tick is run
 it, or when a sample of a later time arrives. dt of a segment's first sample is 0, as in the
 live worker. Calibration: the one given, else the recorded one in force (metadata
 ``calibration``, then each ``margsuit/<suit>/calibration`` record as it comes by).
+
+Samples come in batches (``feed``: a chunk of a recording at a time): the JSON of a batch is
+decoded in one call, each suit's samples become arrays once, a tick is a slice of them, and
+the postures of all the batch's ticks are computed in one vectorised pass
+(``compute_postures``, equal to a loop of ``compute_posture``). Messages are built only on
+request (``Tick.orientations``, ``Tick.pose``), so that no one pays for those nobody reads.
 """
 
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from margsuit.server import messages
@@ -26,13 +35,86 @@ log = logging.getLogger(__name__)
 
 DEFAULT_FILTER = "marins"
 WORKER_ID = "reestimate"
+CALIBRATION = -1  # segment index of a feed event that is a calibration record
+_NAN3 = (float("nan"),) * 3
+
+
+class _Sample(msgspec.Struct, gc=False):
+    """The fields of an ImuSample the filters need (the JSON of an ImuSample decodes to it)."""
+
+    t_ns: int
+    seq: int
+    gyr: tuple[float, float, float]
+    acc: tuple[float, float, float]
+    mag: tuple[float, float, float] | None = None
+    flags: int = 0
+
+
+_samples_decoder = msgspec.json.Decoder(list[_Sample])
+_sample_decoder = msgspec.json.Decoder(_Sample)
+
+Event = tuple[Any, str, int, Any]  # (tag, suit, segment index or CALIBRATION, payload: JSON bytes or a decoded message)
+
+
+class Tick:
+    """One filter-bank call of one suit: the orientations of its samples and the pose after it.
+
+    ``tag`` is the tag of the event whose arrival closed the tick (the replay sends the
+    results right after that message)."""
+
+    __slots__ = (
+        "suit", "tag", "t_ns", "pose_seq", "index", "sample_t_ns", "seq", "q", "rate", "cov_trace", "restarted",
+        "q_E_S", "present", "calibration", "q_E_B", "positions", "angles",
+    )  # fmt: skip
+
+    def orientations(self) -> list[tuple[str, Orientation]]:
+        """(segment, Orientation) of every sample of the tick, in arrival order."""
+        q, rate, trace, restarted = self.q.tolist(), self.rate.tolist(), self.cov_trace.tolist(), self.restarted.tolist()
+        return [
+            (
+                SEGMENTS[index],
+                Orientation(t_ns, seq, tuple(q[row]), tuple(rate[row]), trace[row], WORKER_ID, restarted[row]),
+            )
+            for row, (index, t_ns, seq) in enumerate(zip(self.index.tolist(), self.sample_t_ns.tolist(), self.seq))
+        ]
+
+    def orientation(self, row: int) -> Orientation:
+        """The Orientation of sample ``row`` of the tick."""
+        return Orientation(
+            int(self.sample_t_ns[row]),
+            self.seq[row],
+            tuple(self.q[row].tolist()),
+            tuple(self.rate[row].tolist()),
+            float(self.cov_trace[row]),
+            WORKER_ID,
+            bool(self.restarted[row]),
+        )
+
+    def pose(self, source_ns: int = 0) -> Pose:
+        """The avatar after this tick."""
+        from margsuit.skeleton.posture import ANGLE_NAMES
+
+        return Pose(
+            t_ns=self.t_ns,
+            seq=self.pose_seq,
+            segments=list(SEGMENTS),
+            q=[tuple(r) for r in self.q_E_B.tolist()],
+            positions=[tuple(r) for r in self.positions.tolist()],
+            angles=dict(zip(ANGLE_NAMES, self.angles.tolist())),
+            source_ns=source_ns,
+        )
 
 
 @dataclass
-class _Tick:
+class _Open:
+    """The tick being gathered: its samples are rows start:end of the batch arrays, after ``carry``."""
+
     t_ns: int
     indices: list[int] = field(default_factory=list)
-    samples: list[ImuSample] = field(default_factory=list)
+    start: int | None = None
+    end: int = 0
+    carry: tuple[np.ndarray, ...] | None = None  # rows from earlier batches: gyr, acc, mag, mag_valid, t_ns
+    carry_seq: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -44,7 +126,7 @@ class _SuitState:
     q_E_S: np.ndarray = field(default_factory=lambda: np.tile([1.0, 0.0, 0.0, 0.0], (len(SEGMENTS), 1)))
     present: np.ndarray = field(default_factory=lambda: np.zeros(len(SEGMENTS), dtype=bool))
     expected: set[int] = field(default_factory=set)  # segments seen so far in this suit
-    tick: _Tick | None = None
+    tick: _Open | None = None
     pose_seq: int = 0
 
 
@@ -52,7 +134,7 @@ Output = tuple[str, str | None, Any]  # (suit, segment or None for the pose, mes
 
 
 class Reestimator:
-    """Feed ``ImuSample``s in file order; get Orientation and Pose messages back."""
+    """Feed raw samples in file order (``feed`` a batch, or ``add`` one); get ticks (or messages) back."""
 
     def __init__(
         self,
@@ -76,6 +158,8 @@ class Reestimator:
             suit: {INDEX[name] for name in names if name in INDEX} for suit, names in (expected_segments or {}).items()
         }
         self.suits: dict[str, _SuitState] = {}
+        self.bank_s = 0.0  # s spent inside bank.update (for the benchmark's time split)
+        self.ticks = 0
 
     def reset(self) -> None:
         """Forget all filter state (a seek or a loop starts afresh, identically)."""
@@ -110,78 +194,203 @@ class Reestimator:
             log.warning("recorded calibration ignored: %s", error)
             return fallback
 
+    # -- one at a time ----------------------------------------------------------------------
+
     def add(self, suit: str, segment: str, sample: ImuSample) -> list[Output]:
         """One raw sample; returns the messages that are ready (orientations, then a pose)."""
         index = INDEX.get(segment)
         if index is None:
             return []
-        state = self._suit(suit)
-        state.expected.add(index)
-        out: list[Output] = []
-        tick = state.tick
-        if tick is not None and (tick.t_ns != sample.t_ns or index in tick.indices):
-            out += self._run_tick(suit, state)
-            tick = None
-        if tick is None:
-            tick = state.tick = _Tick(sample.t_ns)
-        tick.indices.append(index)
-        tick.samples.append(sample)
-        if len(tick.indices) >= len(state.expected):
-            out += self._run_tick(suit, state)
-        return out
+        return _outputs(self.feed([(None, suit, index, sample)]))
 
     def finish(self) -> list[Output]:
         """Run the ticks still open (end of the recording)."""
-        out: list[Output] = []
-        for suit, state in self.suits.items():
-            if state.tick is not None:
-                out += self._run_tick(suit, state)
-        return out
+        return _outputs(self.finish_ticks())
 
-    def _run_tick(self, suit: str, state: _SuitState) -> list[Output]:
-        from margsuit.skeleton.posture import compute_posture
+    # -- batches ----------------------------------------------------------------------------
 
-        tick, state.tick = state.tick, None
-        samples = tick.samples
-        index = np.array(tick.indices)
-        gyr = np.array([s.gyr for s in samples], dtype=float)
-        acc = np.array([s.acc for s in samples], dtype=float)
-        mag = np.array([s.mag if s.mag is not None else (np.nan, np.nan, np.nan) for s in samples], dtype=float)
-        mag_valid = np.array([s.mag is not None and not s.flags & messages.FLAG_MAG_INVALID for s in samples])
-        t_ns = np.array([s.t_ns for s in samples], dtype=np.int64)
+    def feed(self, events: Sequence[Event]) -> list[Tick]:
+        """A batch of events in file order: (tag, suit, segment index, payload) for imu samples
+        (payload: ImuSample JSON bytes, or a decoded ImuSample) and (tag, suit, CALIBRATION,
+        CalibrationRecord) for calibration records. Returns the ticks they close, in the order
+        they close, postures computed; a tick's ``tag`` is that of the event that closed it."""
+        by_suit: dict[str, list[int]] = {}
+        for position, event in enumerate(events):
+            by_suit.setdefault(event[1], []).append(position)
+        closed: list[Tick] = []
+        for suit, positions in by_suit.items():
+            closed += self._feed_suit(suit, events, positions)
+        self._postures(closed)
+        if len(by_suit) > 1:
+            closed.sort(key=lambda tick: tick.tag)  # positions; stable within one event
+        for tick in closed:
+            tick.tag = events[tick.tag][0]
+        return closed
+
+    def finish_ticks(self) -> list[Tick]:
+        """The open ticks of every suit, run (end of the recording); their tag is None."""
+        closed = [self._run_tick(suit, state, None, None) for suit, state in self.suits.items() if state.tick is not None]
+        self._postures(closed)
+        return closed
+
+    def _feed_suit(self, suit: str, events: Sequence[Event], positions: list[int]) -> list[Tick]:
+        state = self._suit(suit)
+        imu = [position for position in positions if events[position][2] != CALIBRATION]
+        decoded = _decode_samples([events[position][3] for position in imu])
+        kept = {position: sample for position, sample in zip(imu, decoded) if sample is not None}
+        samples = list(kept.values())
+        arrays = _sample_arrays(samples)
+        closed: list[Tick] = []
+        row = 0
+        for position in positions:
+            index = events[position][2]
+            if index == CALIBRATION:
+                self.calibration_record(suit, events[position][3])
+                continue
+            sample = kept.get(position)
+            if sample is None:  # did not decode (logged)
+                continue
+            state.expected.add(index)
+            tick = state.tick
+            if tick is not None and (tick.t_ns != sample.t_ns or index in tick.indices):
+                closed.append(self._run_tick(suit, state, position, arrays))
+                tick = None
+            if tick is None:
+                tick = state.tick = _Open(sample.t_ns)
+            if tick.start is None:
+                tick.start = row
+            tick.indices.append(index)
+            tick.end = row + 1
+            if len(tick.indices) >= len(state.expected):
+                closed.append(self._run_tick(suit, state, position, arrays))
+            row += 1
+        tick = state.tick
+        if tick is not None and tick.start is not None:  # carried into the next batch
+            tick.carry, tick.carry_seq = self._tick_rows(tick, arrays)
+            tick.start = None
+        return closed
+
+    @staticmethod
+    def _tick_rows(tick: _Open, arrays: Any) -> tuple[tuple[np.ndarray, ...], list[int]]:
+        """gyr, acc, mag, mag_valid, t_ns of the tick's samples, and their seq."""
+        if tick.start is None:
+            return tick.carry, tick.carry_seq
+        rows = slice(tick.start, tick.end)
+        here = tuple(column[rows] for column in arrays[:5])
+        seq = arrays[5][rows]
+        if tick.carry is None:
+            return here, seq
+        return tuple(np.concatenate(pair) for pair in zip(tick.carry, here)), tick.carry_seq + seq
+
+    def _run_tick(self, suit: str, state: _SuitState, tag: Any, arrays: Any) -> Tick:
+        open_tick, state.tick = state.tick, None
+        (gyr, acc, mag, mag_valid, t_ns), seq = self._tick_rows(open_tick, arrays)
+        index = np.array(open_tick.indices)
         last = state.last_t_ns[index]
         restarted = last < 0
         dt = np.where(restarted, 0.0, (t_ns - last) * 1e-9)
+        started = time.perf_counter()
         q, rate, cov_trace = state.bank.update(index, gyr, acc, mag, dt, mag_valid)
+        self.bank_s += time.perf_counter() - started
+        self.ticks += 1
         q = np.asarray(q, dtype=float)
         state.last_t_ns[index] = t_ns
         state.q_E_S[index] = q
         state.present[index] = True
-        out: list[Output] = []
-        for row, sample in enumerate(samples):
-            orientation = Orientation(
-                t_ns=sample.t_ns,
-                seq=sample.seq,
-                q=tuple(q[row].tolist()),
-                rate=tuple(np.asarray(rate[row], dtype=float).tolist()),
-                cov_trace=float(cov_trace[row]),
-                worker=WORKER_ID,
-                restarted=bool(restarted[row]),
-            )
-            out.append((suit, SEGMENTS[index[row]], orientation))
-        posture = compute_posture(self.body, state.calibration, state.q_E_S, state.present)
-        pose = Pose(
-            t_ns=tick.t_ns,
-            seq=state.pose_seq,
-            segments=list(SEGMENTS),
-            q=[tuple(r) for r in np.asarray(posture.q_E_B, dtype=float).tolist()],
-            positions=[tuple(r) for r in np.asarray(posture.positions, dtype=float).tolist()],
-            angles={name: float(value) for name, value in dict(posture.angles).items()},
-            source_ns=0,
-        )
+        tick = Tick()
+        tick.suit, tick.tag, tick.t_ns, tick.pose_seq = suit, tag, open_tick.t_ns, state.pose_seq
+        tick.index, tick.sample_t_ns, tick.seq = index, t_ns, seq
+        tick.q, tick.rate, tick.cov_trace = q, np.asarray(rate, dtype=float), np.asarray(cov_trace, dtype=float)
+        tick.restarted = restarted
+        tick.q_E_S, tick.present, tick.calibration = state.q_E_S.copy(), state.present.copy(), state.calibration
         state.pose_seq += 1
-        out.append((suit, None, pose))
-        return out
+        return tick
+
+    def _postures(self, ticks: list[Tick]) -> None:
+        """The posture after each tick, one vectorised pass per suit and calibration in force."""
+        from margsuit.skeleton.posture import compute_postures
+
+        groups: dict[tuple[str, int], list[Tick]] = {}
+        for tick in ticks:
+            groups.setdefault((tick.suit, id(tick.calibration)), []).append(tick)
+        for group in groups.values():
+            q_E_B, positions, angles = compute_postures(
+                self.body,
+                group[0].calibration,
+                np.stack([tick.q_E_S for tick in group]),
+                np.stack([tick.present for tick in group]),
+            )
+            for tick, q_row, positions_row, angles_row in zip(group, q_E_B, positions, angles):
+                tick.q_E_B, tick.positions, tick.angles = q_row, positions_row, angles_row
+
+
+def _decode_samples(payloads: list[Any]) -> list[Any]:
+    """ImuSample JSON (or decoded samples) -> samples (None for one that does not decode); one decoder call for a batch."""
+    if not payloads or not isinstance(payloads[0], (bytes, bytearray, memoryview)):
+        return payloads
+    try:
+        return _samples_decoder.decode(b"[" + b",".join(payloads) + b"]")
+    except msgspec.DecodeError:
+        samples = []
+        for payload in payloads:
+            try:
+                samples.append(_sample_decoder.decode(payload))
+            except msgspec.DecodeError as error:
+                log.warning("skipped an imu sample that does not decode: %s", error)
+                samples.append(None)
+        return samples
+
+
+def _sample_arrays(samples: list[Any]) -> tuple:
+    """gyr, acc, mag (n, 3), mag_valid (n,), t_ns (n,) int64 as contiguous arrays, and seq (a list)."""
+    flat = np.array([s.gyr + s.acc + (s.mag if s.mag is not None else _NAN3) for s in samples], dtype=float).reshape(-1, 9)
+    return (
+        np.ascontiguousarray(flat[:, 0:3]),
+        np.ascontiguousarray(flat[:, 3:6]),
+        np.ascontiguousarray(flat[:, 6:9]),
+        np.array([s.mag is not None and not s.flags & messages.FLAG_MAG_INVALID for s in samples], dtype=bool),
+        np.array([s.t_ns for s in samples], dtype=np.int64),
+        [s.seq for s in samples],
+    )
+
+
+def _outputs(ticks: list[Tick]) -> list[Output]:
+    out: list[Output] = []
+    for tick in ticks:
+        out += [(tick.suit, segment, orientation) for segment, orientation in tick.orientations()]
+        out.append((tick.suit, None, tick.pose()))
+    return out
+
+
+def reestimate_batches(recording: Any, reestimator: Reestimator) -> Iterator[list[Tick]]:
+    """Offline: the ticks of every chunk of a scanned recording (imu and calibration channels), then the open ones."""
+    routes: dict[int, tuple[str, int] | None] = {}
+    for batch in recording.batches():
+        events: list[Event] = []
+        for position, (channel_id, _log_time, _publish_time, data) in enumerate(batch):
+            route = routes.get(channel_id, False)
+            if route is False:
+                route = routes[channel_id] = _route(recording.contents.channels.get(channel_id))
+            if route is None:
+                continue
+            if route[1] == CALIBRATION:
+                data = messages.decode(CalibrationRecord, data)
+            events.append((position, route[0], route[1], data))
+        if events:
+            yield reestimator.feed(events)
+    yield reestimator.finish_ticks()
+
+
+def _route(channel: Any) -> tuple[str, int] | None:
+    """(suit, segment index or CALIBRATION) of a channel the re-estimation reads, else None."""
+    if channel is None or channel.message_encoding != "json":
+        return None
+    parts = channel.topic.split("/")
+    if len(parts) == 4 and parts[0] == "margsuit" and parts[2] == "imu" and parts[3] in INDEX:
+        return parts[1], INDEX[parts[3]]
+    if len(parts) == 3 and parts[0] == "margsuit" and not parts[1].startswith("@") and parts[2] == "calibration":
+        return parts[1], CALIBRATION
+    return None
 
 
 def reestimator_for(recording: Any, filter_name: str | None = None, calibration: Any = None) -> Reestimator:
