@@ -8,7 +8,14 @@ catch up. ``speed`` 0 sends as fast as the bus takes it. Commands on
 at ``STATE_HZ``. Control keys and per-suit commands of the recording are not replayed (they
 are requests, and would start or stop things in the live session), nor the Foxglove channels.
 ``reestimate``: only the raw streams go out, orientations and poses are computed here again
-(server/reestimate.py). ``raw_only``: only the raw streams, the live pool estimates.
+(server/reestimate.py), a chunk at a time at speed 0 and a little ahead of the schedule
+otherwise (the results depend on the file alone). ``raw_only``: only the raw streams, the
+live pool estimates.
+
+The file is read a chunk at a time into plain (log_time, route, data) tuples; the messages
+that are due go out together, the clock and the commands are looked at between them. A
+key that no subscriber matches (Zenoh's matching status, kept up to date by a listener) is
+not put and its message not encoded: nobody would receive it.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import argparse
 import bisect
 import collections
 import logging
+import math
 import os
 import threading
 import time
@@ -27,15 +35,20 @@ import msgspec
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
 from margsuit.server.mcap_io import JSON_ENCODING, McapFile, is_control_key, open_recording
-from margsuit.skeleton.segments import SEGMENTS
+from margsuit.server.reestimate import CALIBRATION
+from margsuit.skeleton.segments import INDEX, SEGMENTS
 
 log = logging.getLogger(__name__)
 
 STATE_HZ = 5.0
 RAW_STREAMS = frozenset({"imu", "truth", "status", "calibration"})
 DERIVED_STREAMS = frozenset({"orientation", "pose"})
+STATE_PERIOD_NS = int(1e9 / STATE_HZ)
 COMMAND_POLL_S = 0.05  # s, longest wait before commands are looked at again
 SPIN_S = 0.0005  # s, the last part of a wait is spun for timing precision
+BURST = 256  # messages sent at speed 0 between two looks at the commands
+WINDOW_S = 0.01  # s of wall time re-estimated at once when the replay keeps a schedule
+LOOKAHEAD_NS = 50_000_000  # ns, how far ahead of the schedule re-estimation may run
 
 
 def _stream(topic: str) -> str | None:
@@ -43,6 +56,29 @@ def _stream(topic: str) -> str | None:
     if len(parts) < 3 or parts[0] != "margsuit" or parts[1].startswith("@"):
         return None
     return parts[2]
+
+
+class _Route:
+    """One key the replay publishes on: its publisher, and whether any subscriber matches it now."""
+
+    __slots__ = ("key", "stream", "suit", "index", "publisher", "listener", "heard")
+
+    def __init__(self, session: Any, key: str, stream: str | None = None, suit: str = "", index: int | None = None):
+        self.key, self.stream, self.suit, self.index = key, stream, suit, index
+        self.heard = False
+        self.publisher = bus.publisher(session, key)
+        # Zenoh calls this on every change (and soon after, when a subscriber already matches);
+        # the status read now covers the messages sent before that first call.
+        self.listener = self.publisher.declare_matching_listener(self._on_matching)
+        if self.publisher.matching_status.matching:
+            self.heard = True
+
+    def _on_matching(self, status: Any) -> None:
+        self.heard = status.matching
+
+    def close(self) -> None:
+        self.listener.undeclare()
+        self.publisher.undeclare()
 
 
 class Replayer:
@@ -82,9 +118,12 @@ class Replayer:
             from margsuit.server.reestimate import reestimator_for
 
             self.reestimator = reestimator_for(self.recording, filter_name, calibration)
-        self.published = 0
+        self.published = 0  # messages sent out (to the bus, or dropped because no subscriber matched)
+        self.unheard = 0  # of those, the ones no subscriber matched
         self.position_ns = 0  # log time of the last message sent, relative to start_time
-        self._publishers: dict[str, Any] = {}
+        self._routes: dict[int, _Route | None] = {}  # channel id -> route (None: not replayed)
+        self._by_key: dict[str, _Route] = {}
+        self._outputs: dict[str, tuple[list[_Route | None], _Route]] = {}  # suit -> orientation routes by segment, pose
         self._commands: collections.deque[messages.Command] = collections.deque()
         self._wake = threading.Event()
         self._state_seq = 0
@@ -92,6 +131,7 @@ class Replayer:
         self._command_subscriber = None
         self._chunk_times = [mark.start_time for mark in contents.chunks]
         self._keep: dict[str, bool] = {}
+        self._window_ns = 0  # wall time the last re-estimated stretch took
 
     @property
     def duration_s(self) -> float:
@@ -103,27 +143,59 @@ class Replayer:
         self._state_publisher = bus.publisher(self.session, bus.control_key("replay"))
         self._command_subscriber = self.session.declare_subscriber(bus.control_key("command"), self._on_command)
         # Declare every publisher now: a declaration in the timed loop would delay its message.
-        for channel in self.recording.contents.channels.values():
-            if self._wanted(channel.topic, channel.message_encoding):
-                self._publishers[channel.topic] = bus.publisher(self.session, channel.topic)
+        for channel_id in list(self.recording.contents.channels):
+            self._route(channel_id)
         if self.reestimator is not None:
-            for suit, segments in self.reestimator.expected_segments.items():
-                for index in segments:
-                    key = bus.orientation_key(suit, SEGMENTS[index])
-                    self._publishers[key] = bus.publisher(self.session, key)
-                self._publishers[bus.pose_key(suit)] = bus.publisher(self.session, bus.pose_key(suit))
+            for suit in self.reestimator.expected_segments:
+                self._output_routes(suit)
         return self
 
     def __exit__(self, *_exc: object) -> None:
         if self._command_subscriber is not None:
             self._command_subscriber.undeclare()
-        for publisher in self._publishers.values():
-            publisher.undeclare()
-        self._publishers.clear()
+        for route in self._by_key.values():
+            route.close()
+        self._by_key.clear()
+        self._routes.clear()
+        self._outputs.clear()
         if self._state_publisher is not None:
             self._publish_state()
             self._state_publisher.undeclare()
         self.recording.close()
+
+    def _key_route(self, key: str, stream: str | None = None, suit: str = "", index: int | None = None) -> _Route:
+        route = self._by_key.get(key)
+        if route is None:
+            route = self._by_key[key] = _Route(self.session, key, stream, suit, index)
+        return route
+
+    def _route(self, channel_id: int) -> _Route | None:
+        """The route of a channel of the file (None: not replayed), made on first use."""
+        if channel_id in self._routes:
+            return self._routes[channel_id]
+        channel = self.recording.contents.channels.get(channel_id)
+        route = None
+        if channel is not None and self._wanted(channel.topic, channel.message_encoding):
+            parts = channel.topic.split("/")
+            index = None
+            if self.reestimator is not None:
+                if parts[2] == "imu" and len(parts) == 4:
+                    index = INDEX.get(parts[3])
+                elif parts[2] == "calibration" and len(parts) == 3:
+                    index = CALIBRATION
+            route = self._key_route(channel.topic, parts[2], parts[1], index)
+        if channel is not None:
+            self._routes[channel_id] = route
+        return route
+
+    def _output_routes(self, suit: str) -> tuple[list[_Route | None], _Route]:
+        """The orientation routes (by segment index) and the pose route of a re-estimated suit."""
+        routes = self._outputs.get(suit)
+        if routes is None:
+            expected = self.reestimator.expected_segments.get(suit, set()) if self.reestimator is not None else set()
+            orientation = [self._key_route(bus.orientation_key(suit, segment)) if i in expected else None for i, segment in enumerate(SEGMENTS)]
+            routes = self._outputs[suit] = orientation, self._key_route(bus.pose_key(suit))
+        return routes
 
     def _on_command(self, sample: Any) -> None:
         try:
@@ -134,13 +206,6 @@ class Replayer:
         if command.action in ("play", "pause", "speed", "seek", "loop"):
             self._commands.append(command)
             self._wake.set()
-
-    def _put(self, key: str, data: bytes) -> None:
-        publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self._publishers[key] = bus.publisher(self.session, key)
-        publisher.put(data)
-        self.published += 1
 
     def _publish_state(self) -> None:
         if self._state_publisher is None:
@@ -183,57 +248,77 @@ class Replayer:
         index = bisect.bisect_right(self._chunk_times, target_ns) - 2
         return chunks[max(index, 0)].offset
 
+    def _items(self, batch: list[tuple[int, int, int, bytes]], skip_before: int) -> list[tuple[int, _Route, bytes]]:
+        """(log_time, route, data) of the batch's messages that are replayed, from ``skip_before`` on."""
+        routes, route_of = self._routes, self._route
+        items = []
+        for channel_id, log_time, _publish_time, data in batch:
+            route = routes[channel_id] if channel_id in routes else route_of(channel_id)
+            if route is not None and log_time >= skip_before:
+                items.append((log_time, route, data))
+        return items
+
     def run(self, stop: threading.Event) -> None:
         """Replay until the end of the file (or forever with loop / hold_at_end) or ``stop``."""
         seek_to: int | None = 0
-        next_state = 0.0
+        next_state = 0
         while not stop.is_set():
             if seek_to is not None:
                 target = self.start_time + seek_to
                 offset = self._offset_for(target) if seek_to > 0 else None
-                stream = self.recording.messages(offset, topics=None)
+                batches = self.recording.batches(offset)
                 skip_before, seek_to = target, None
                 if self.reestimator is not None:
                     self.reestimator.reset()
                 anchor_wall, anchor_log = time.monotonic_ns(), target
             restart = False
-            for message in stream:
-                if message.log_time < skip_before:
-                    continue
-                if not self._wanted(message.topic, message.encoding):
-                    continue
-                # Wait for this message's time; look at commands meanwhile.
-                while True:
+            for batch in batches:
+                items = self._items(batch, skip_before)
+                count = len(items)
+                ticks_at: dict[int, list] = {}
+                computed = 0 if self.reestimator is not None else count  # items whose re-estimation is done
+                k = 0
+                while k < count:
+                    # Look at commands, the stop and the state between sends.
                     if self._commands:
-                        anchor_wall, anchor_log, seek_to = self._obey(anchor_wall, anchor_log, message.log_time)
+                        anchor_wall, anchor_log, seek_to = self._obey(anchor_wall, anchor_log, items[k][0])
                         if seek_to is not None:
                             restart = True
                             break
                     if stop.is_set():
                         return
-                    now = time.monotonic()
+                    now = time.monotonic_ns()
                     if now >= next_state:
-                        next_state = now + 1.0 / STATE_HZ
+                        next_state = now + STATE_PERIOD_NS
                         self._publish_state()
                     if not self.playing:
                         self._wake.wait(COMMAND_POLL_S)
                         self._wake.clear()
                         continue
-                    if self.speed == 0:
-                        break
-                    due = anchor_wall + (message.log_time - anchor_log) / self.speed
-                    remaining = (due - time.monotonic_ns()) * 1e-9
-                    if remaining <= 0:
-                        break
-                    if remaining > SPIN_S:
-                        if self._wake.wait(min(remaining - SPIN_S, COMMAND_POLL_S)):
-                            self._wake.clear()
+                    speed = self.speed
+                    if speed == 0:
+                        limit = math.inf
+                        last = min(count, k + BURST)
                     else:
-                        time.sleep(0)
+                        due = anchor_wall + (items[k][0] - anchor_log) / speed
+                        if due > now:
+                            if (
+                                computed < count
+                                and due - now > self._window_ns
+                                and anchor_wall + (items[computed][0] - anchor_log) / speed - now < LOOKAHEAD_NS
+                            ):
+                                # Re-estimate the next stretch while waiting for this one, when there is time.
+                                computed = self._reestimate(items, computed, ticks_at, speed)
+                                continue
+                            self._wait((due - now) * 1e-9)
+                            continue
+                        limit = anchor_log + (now - anchor_wall) * speed  # every message due by now goes
+                        last = count
+                    if k >= computed:
+                        computed = self._reestimate(items, computed, ticks_at, speed)
+                    k = self._send(items, k, min(last, computed), limit, ticks_at)
                 if restart:
                     break
-                self.position_ns = message.log_time - self.start_time
-                self._send(message)
             if restart:
                 continue
             self._finish_reestimate()
@@ -245,6 +330,86 @@ class Replayer:
                 break
             seek_to = self._hold(stop)
         self._publish_state()
+
+    def _wait(self, remaining_s: float) -> None:
+        """Sleep until ``remaining_s`` from now (a command wakes it), the last part spun for precision."""
+        if remaining_s > SPIN_S:
+            if self._wake.wait(min(remaining_s - SPIN_S, COMMAND_POLL_S)):
+                self._wake.clear()
+        else:
+            time.sleep(0)
+
+    def _send(self, items: list, k: int, last: int, limit: float, ticks_at: dict[int, list]) -> int:
+        """Send items k.. up to ``last`` (excluded) whose log time is at most ``limit``; returns the next k."""
+        start = k
+        while k < last:
+            log_time, route, data = items[k]
+            if log_time > limit and k > start:
+                break
+            if route.heard:
+                if route.stream == "pose":
+                    # source_ns is the wall time the newest sample went out: now, in a replay.
+                    pose = messages.decode(messages.Pose, data)
+                    data = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                route.publisher.put(data)
+            else:
+                self.unheard += 1
+            self.published += 1
+            if k in ticks_at:
+                self._publish_ticks(ticks_at.pop(k))
+            k += 1
+        self.position_ns = items[k - 1][0] - self.start_time
+        return k
+
+    def _reestimate(self, items: list, begin: int, ticks_at: dict[int, list], speed: float) -> int:
+        """Feed items from ``begin`` through the re-estimator (the whole batch at speed 0, else
+        WINDOW_S of wall time); file the ticks under the item after which they go out."""
+        started = time.monotonic_ns()
+        count = len(items)
+        if speed == 0:
+            end = count
+        else:
+            horizon = items[begin][0] + WINDOW_S * 1e9 * speed
+            end = begin + 1
+            while end < count and items[end][0] < horizon:
+                end += 1
+        events = []
+        for position in range(begin, end):
+            _log_time, route, data = items[position]
+            index = route.index
+            if index is None:
+                continue
+            if index == CALIBRATION:
+                try:
+                    data = messages.decode(messages.CalibrationRecord, data)
+                except msgspec.DecodeError:
+                    log.warning("ignored a calibration record on %s that does not decode", route.key)
+                    continue
+            events.append((position, route.suit, index, data))
+        if events:
+            for tick in self.reestimator.feed(events):
+                ticks_at.setdefault(tick.tag, []).append(tick)
+        if speed != 0:
+            self._window_ns = time.monotonic_ns() - started  # what the next stretch will probably cost
+        return end
+
+    def _publish_ticks(self, ticks: list) -> None:
+        """The orientations and pose of re-estimated ticks, on the keys someone listens to."""
+        for tick in ticks:
+            orientation_routes, pose_route = self._output_routes(tick.suit)
+            for row, index in enumerate(tick.index.tolist()):
+                route = orientation_routes[index]
+                if route is None:
+                    route = orientation_routes[index] = self._key_route(bus.orientation_key(tick.suit, SEGMENTS[index]))
+                if route.heard:
+                    route.publisher.put(messages.encode(tick.orientation(row)))
+                else:
+                    self.unheard += 1
+            if pose_route.heard:
+                pose_route.publisher.put(messages.encode(tick.pose(source_ns=time.time_ns())))
+            else:
+                self.unheard += 1
+            self.published += len(tick.index) + 1
 
     def _hold(self, stop: threading.Event) -> int | None:
         """At the end: paused until a seek (go there) or play (start again); None when stopped."""
@@ -292,34 +457,9 @@ class Replayer:
         # Re-anchor: the next message is due now (or, after a seek, the seek target is).
         return time.monotonic_ns(), next_log, seek_to
 
-    def _send(self, message: Any) -> None:
-        stream = _stream(message.topic)
-        if stream == "pose":
-            # source_ns is the wall time the newest sample went out: now, in a replay.
-            pose = messages.decode(messages.Pose, message.data)
-            self._put(message.topic, messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns())))
-        else:
-            self._put(message.topic, message.data)
-        if self.reestimator is None:
-            return
-        if stream == "imu":
-            suit, segment = message.topic.split("/")[1], message.topic.split("/")[3]
-            sample = messages.decode(messages.ImuSample, message.data)
-            self._publish_outputs(self.reestimator.add(suit, segment, sample))
-        elif stream == "calibration":
-            suit = message.topic.split("/")[1]
-            self.reestimator.calibration_record(suit, messages.decode(messages.CalibrationRecord, message.data))
-
     def _finish_reestimate(self) -> None:
         if self.reestimator is not None:
-            self._publish_outputs(self.reestimator.finish())
-
-    def _publish_outputs(self, outputs: list) -> None:
-        for suit, segment, result in outputs:
-            key = bus.orientation_key(suit, segment) if segment is not None else bus.pose_key(suit)
-            if segment is None:
-                result = msgspec.structs.replace(result, source_ns=time.time_ns())
-            self._put(key, messages.encode(result))
+            self._publish_ticks(self.reestimator.finish_ticks())
 
 
 def run_replay(
