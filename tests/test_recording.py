@@ -458,3 +458,25 @@ def test_reader_copes_with_a_file_cut_anywhere(recorded, tmp_path):
             assert count == recording.contents.message_count
         assert previous <= count <= total
         previous = count
+
+
+def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_them(tmp_path):
+    path = str(tmp_path / "chunks.mcap")
+    items = [(key, m) for key, m in simulated_messages(250) if "/imu/" in key or "/pose" in key]
+    record(path, items)  # paced: 2.5 s, so several one-second chunks
+    with open(path, "rb") as stream:
+        standard = [
+            (channel.topic, message.log_time, message.publish_time, message.data)
+            for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False)
+        ]
+    with open_recording(path) as recording:
+        batches = list(recording.batches())
+        channels = recording.contents.channels
+        ours = [(channels[c].topic, log, publish, data) for batch in batches for c, log, publish, data in batch]
+        assert len(batches) == len(recording.contents.chunks) >= 3
+        assert [tuple(m)[3:] for m in recording.messages()] == [(log, publish, data) for _, log, publish, data in ours]
+        # From a chunk's offset on: that chunk's messages and all after it.
+        middle = recording.contents.chunks[len(batches) // 2]
+        tail = [m for batch in recording.batches(middle.offset) for m in batch]
+        assert tail == [m for batch in batches[len(batches) // 2 :] for m in batch]
+    assert ours == standard

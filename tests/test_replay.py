@@ -13,8 +13,12 @@ from margsuit.estimator import quaternion
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
 from margsuit.server.mcap_io import open_recording
-from margsuit.server.reestimate import reestimator_for
+from margsuit.server.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
 from margsuit.server.replay import Replayer, run_replay
+from margsuit.skeleton.body import BodyModel
+from margsuit.skeleton.calibration import Calibration
+from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures
+from margsuit.skeleton.segments import INDEX, SEGMENTS
 from test_recording import record, simulated_messages, wait_matched, wait_until
 
 
@@ -219,10 +223,10 @@ def test_pause_play_seek_speed_and_loop_commands(paced_recording, sessions):
             commands.undeclare()
 
 
-def reestimated(server, client, path: str) -> tuple[list, list, list]:
+def reestimated(server, client, path: str, speed: float = 0.0) -> tuple[list, list, list]:
     collector = Collector(client)
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
-    run_replay(server, path, speed=0.0, reestimate=True)
+    run_replay(server, path, speed=speed, reestimate=True)
     with open_recording(path) as recording:
         imu_count = sum(1 for m in recording.messages() if "/imu/" in m.topic)
     wait_until(lambda: len(collector.of("orientation")) >= imu_count and len(collector.of("pose")) >= imu_count // 15)
@@ -256,11 +260,125 @@ def test_reestimation_is_identical_run_to_run_and_tracks_the_truth(paced_recordi
         outputs += offline.finish()
     assert [o for _, segment, o in outputs if segment is not None] == [o for _, o in orientations]
     assert [p for _, segment, p in outputs if segment is None] == poses
+    # And to the batch path over the file's chunks.
+    with open_recording(path) as recording:
+        ticks = [tick for batch in reestimate_batches(recording, reestimator_for(recording)) for tick in batch]
+    assert [o for tick in ticks for _, o in tick.orientations()] == [o for _, o in orientations]
+    assert [tick.pose() for tick in ticks] == poses
     # The filter was fed the right samples: after 1 s it follows the simulator's truth.
     truth = {(key.split("/")[3], m.t_ns): m.q for key, m in items if "/truth/" in key}
     late = [(key.split("/")[3], o) for key, o in orientations if o.t_ns >= 1.0e9]
     errors = quaternion.angle_between(np.array([o.q for _, o in late]), np.array([truth[(s, o.t_ns)] for s, o in late]))
     assert np.degrees(np.median(errors)) < 10.0
+
+
+def random_calibration(rng) -> Calibration:
+    q_S_B, heading = (quaternion.normalize(rng.normal(size=(15, 4))) for _ in range(2))
+    return Calibration(q_S_B, heading, np.ones(15, dtype=bool), "npose")
+
+
+def test_batch_postures_equal_a_loop_of_compute_posture():
+    rng = np.random.default_rng(11)
+    body = BodyModel.from_height(1.68)
+    q_E_S = quaternion.normalize(rng.normal(size=(40, 15, 4)))
+    present = rng.random((40, 15)) > 0.3
+    present[:10] = True
+    present[10, INDEX["pelvis"]] = present[10, INDEX["torso"]] = False
+    for calibration in (Calibration.identity(), random_calibration(rng)):
+        q_E_B, positions, angles = compute_postures(body, calibration, q_E_S, present)
+        for frame in range(len(q_E_S)):
+            one = compute_posture(body, calibration, q_E_S[frame], present[frame])
+            assert np.array_equal(one.q_E_B, q_E_B[frame]) and np.array_equal(one.positions, positions[frame])
+            assert np.array_equal([one.angles[name] for name in ANGLE_NAMES], angles[frame])
+
+
+def two_suit_events(rng) -> list:
+    """Two suits interleaved tick by tick; suit1 lacks its head sensor, its left hand is 6-axis, and a
+    recorded calibration for it comes into force a third of the way in."""
+    first = [(key, m) for key, m in simulated_messages(60, "suit0", seed=7) if "/imu/" in key]
+    second = [
+        (key, msgspec.structs.replace(m, mag=None) if key.endswith("/hand_l") else m)
+        for key, m in simulated_messages(60, "suit1", seed=8)
+        if "/imu/" in key and not key.endswith("/head")
+    ]
+    events = []
+    for tick in range(60):
+        for key, sample in first[tick * 15 : tick * 15 + 15] + second[tick * 14 : tick * 14 + 14]:
+            parts = key.split("/")
+            events.append((len(events), parts[1], INDEX[parts[3]], messages.encode(sample)))
+        if tick == 20:
+            record = messages.CalibrationRecord(t_ns=0, seq=1, method="npose", calibration=random_calibration(rng).to_dict())
+            events.append((len(events), "suit1", CALIBRATION, record))
+    return events
+
+
+def test_reestimation_in_batches_equals_one_sample_at_a_time():
+    rng = np.random.default_rng(3)
+    events = two_suit_events(rng)
+    expected = {"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}}
+    one = Reestimator(expected_segments=expected)
+    reference = []  # (position of the event, suit, segment or None, message)
+    for position, suit, index, payload in events:
+        if index == CALIBRATION:
+            one.calibration_record(suit, payload)
+        else:
+            reference += [(position, *out) for out in one.add(suit, SEGMENTS[index], messages.decode(messages.ImuSample, payload))]
+    reference += [(None, *out) for out in one.finish()]
+    assert sum(1 for _, _, segment, _ in reference if segment is None) == 120
+    # Batches cut anywhere (ticks carried from one batch into the next), and the whole stream as one.
+    for cuts in (sorted(rng.choice(np.arange(1, len(events)), 25, replace=False)), []):
+        batched = Reestimator(expected_segments=expected)
+        got = []
+        for batch in np.split(np.array(events, dtype=object), cuts):
+            ticks = batched.feed([tuple(event) for event in batch])
+            ticks += batched.finish_ticks() if batch[-1][0] == len(events) - 1 else []
+            for tick in ticks:
+                got += [(tick.tag, tick.suit, segment, o) for segment, o in tick.orientations()]
+                got.append((tick.tag, tick.suit, None, tick.pose()))
+        assert got == reference
+
+
+def test_reestimation_on_a_schedule_equals_as_fast_as_possible(paced_recording, sessions):
+    path, _ = paced_recording
+    server, client = sessions
+    fastest = reestimated(server, client, path)
+    collector = Collector(client)
+    wait_for_subscriber(server, bus.imu_key("suit0", "head"))
+    run_replay(server, path, speed=3.0, reestimate=True)  # re-estimated a little ahead of the schedule
+    wait_until(lambda: len(collector.of("pose")) >= 150)
+    collector.subscriber.undeclare()
+    orientations = [(key, messages.decode(messages.Orientation, data)) for key, data, _ in collector.of("orientation")]
+    poses = [msgspec.structs.replace(messages.decode(messages.Pose, data), source_ns=0) for _, data, _ in collector.of("pose")]
+    assert (orientations, poses) == fastest[:2]
+    # Each pose goes out after the imu samples of its tick, not ahead of them.
+    arrived = collector.items
+    for pose in poses[::10]:
+        pose_at = next(i for i, (key, data, _) in enumerate(arrived) if key.endswith("/pose") and messages.decode(messages.Pose, data).seq == pose.seq)
+        last_imu = max(i for i, (key, data, _) in enumerate(arrived) if "/imu/" in key and messages.decode(messages.ImuSample, data).t_ns == pose.t_ns)
+        assert last_imu < pose_at
+
+
+def test_a_key_nobody_subscribes_to_is_not_sent_and_a_late_subscriber_gets_the_rest(paced_recording, sessions):
+    path, items = paced_recording
+    server, client = sessions
+    expected = [messages.encode(m) for key, m in items if key == bus.imu_key("suit0", "head")]
+    stop = threading.Event()
+    replayer = Replayer(server, path, speed=1.0)
+    with replayer:
+        thread = threading.Thread(target=replayer.run, args=(stop,))
+        thread.start()
+        try:
+            wait_until(lambda: replayer.position_ns > 400_000_000)
+            assert replayer.unheard == replayer.published > 0  # no subscriber at all so far
+            collector = Collector(client, bus.imu_key("suit0", "head"))
+            thread.join(10)
+        finally:
+            stop.set()
+            thread.join()
+    got = [data for _, data, _ in collector.items]
+    # From the moment it matched, every message on the key, none skipped.
+    assert 0 < len(got) < len(expected) - 30 and got == expected[-len(got) :]
+    assert replayer.unheard < replayer.published
 
 
 def test_bad_files_are_user_errors(tmp_path, sessions):
