@@ -17,6 +17,7 @@ request (``Tick.orientations``, ``Tick.pose``), so that no one pays for those no
 
 from __future__ import annotations
 
+import bisect
 import logging
 import time
 from collections.abc import Iterator, Sequence
@@ -105,15 +106,26 @@ class Tick:
         )
 
 
+class _Rows:
+    """One suit's samples of a batch as columns: arrays for the bank, lists for the messages."""
+
+    __slots__ = ("columns", "seq", "t_ns", "index", "positions")
+    COLUMNS = ("gyr", "acc", "mag", "mag_valid", "t_ns", "index", "dt", "restarted")
+
+    def __init__(self, columns: tuple[np.ndarray, ...], seq: list[int], t_ns: list[int], index: list[int], positions: list[int]):
+        self.columns = columns  # as COLUMNS: (n, 3) float x3, (n,) bool, int64, intp, float (s), bool
+        self.seq, self.t_ns, self.index, self.positions = seq, t_ns, index, positions
+
+
 @dataclass
 class _Open:
-    """The tick being gathered: its samples are rows start:end of the batch arrays, after ``carry``."""
+    """The tick being gathered: its samples are rows start:end of the batch, after ``carry``."""
 
     t_ns: int
     indices: list[int] = field(default_factory=list)
     start: int | None = None
     end: int = 0
-    carry: tuple[np.ndarray, ...] | None = None  # rows from earlier batches: gyr, acc, mag, mag_valid, t_ns
+    carry: tuple[np.ndarray, ...] | None = None  # its rows from earlier batches, as _Rows.COLUMNS
     carry_seq: list[int] = field(default_factory=list)
 
 
@@ -237,64 +249,80 @@ class Reestimator:
         state = self._suit(suit)
         imu = [position for position in positions if events[position][2] != CALIBRATION]
         decoded = _decode_samples([events[position][3] for position in imu])
-        kept = {position: sample for position, sample in zip(imu, decoded) if sample is not None}
-        samples = list(kept.values())
-        arrays = _sample_arrays(samples)
+        kept = [(position, sample) for position, sample in zip(imu, decoded) if sample is not None]
+        rows = _rows(state, [sample for _, sample in kept], [events[position][2] for position, _ in kept], [p for p, _ in kept])
         closed: list[Tick] = []
-        row = 0
+        # Calibration records split the rows into stretches; each comes into force between two.
+        begin = 0
         for position in positions:
-            index = events[position][2]
-            if index == CALIBRATION:
+            if events[position][2] == CALIBRATION:
+                end = bisect.bisect_left(rows.positions, position, begin)
+                self._stretch(suit, state, rows, begin, end, closed)
                 self.calibration_record(suit, events[position][3])
-                continue
-            sample = kept.get(position)
-            if sample is None:  # did not decode (logged)
-                continue
-            state.expected.add(index)
-            tick = state.tick
-            if tick is not None and (tick.t_ns != sample.t_ns or index in tick.indices):
-                closed.append(self._run_tick(suit, state, position, arrays))
-                tick = None
-            if tick is None:
-                tick = state.tick = _Open(sample.t_ns)
-            if tick.start is None:
-                tick.start = row
-            tick.indices.append(index)
-            tick.end = row + 1
-            if len(tick.indices) >= len(state.expected):
-                closed.append(self._run_tick(suit, state, position, arrays))
-            row += 1
+                begin = end
+        self._stretch(suit, state, rows, begin, len(rows.positions), closed)
         tick = state.tick
         if tick is not None and tick.start is not None:  # carried into the next batch
-            tick.carry, tick.carry_seq = self._tick_rows(tick, arrays)
+            tick.carry, tick.carry_seq = self._tick_rows(tick, rows)
             tick.start = None
         return closed
 
+    def _stretch(self, suit: str, state: _SuitState, rows: _Rows, begin: int, end: int, closed: list[Tick]) -> None:
+        """Rows begin:end into ticks. A run of rows of one sensor time is a whole tick when its
+        segments are distinct and all seen before (the steady state); else sample by sample."""
+        if begin >= end:
+            return
+        t_ns, indices, expected = rows.t_ns, rows.index, state.expected
+        t_column = rows.columns[4][begin:end]
+        starts = (np.flatnonzero(t_column[1:] != t_column[:-1]) + begin + 1).tolist()
+        for run_start, run_end in zip([begin, *starts], [*starts, end]):
+            run = indices[run_start:run_end]
+            tick = state.tick
+            t = t_ns[run_start]
+            distinct = set(run)
+            if len(distinct) == len(run) and distinct <= expected and (tick is None or tick.t_ns != t):
+                if tick is not None:
+                    closed.append(self._run_tick(suit, state, rows.positions[run_start], rows))
+                state.tick = _Open(t, run, run_start, run_end)
+                if len(run) >= len(expected):
+                    closed.append(self._run_tick(suit, state, rows.positions[run_end - 1], rows))
+                continue
+            for row in range(run_start, run_end):
+                index = indices[row]
+                expected.add(index)
+                tick = state.tick
+                if tick is not None and (tick.t_ns != t or index in tick.indices):
+                    closed.append(self._run_tick(suit, state, rows.positions[row], rows))
+                    tick = None
+                if tick is None:
+                    tick = state.tick = _Open(t)
+                if tick.start is None:
+                    tick.start = row
+                tick.indices.append(index)
+                tick.end = row + 1
+                if len(tick.indices) >= len(expected):
+                    closed.append(self._run_tick(suit, state, rows.positions[row], rows))
+
     @staticmethod
-    def _tick_rows(tick: _Open, arrays: Any) -> tuple[tuple[np.ndarray, ...], list[int]]:
-        """gyr, acc, mag, mag_valid, t_ns of the tick's samples, and their seq."""
+    def _tick_rows(tick: _Open, rows: _Rows | None) -> tuple[tuple[np.ndarray, ...], list[int]]:
+        """The tick's samples as _Rows.COLUMNS, and their seq."""
         if tick.start is None:
             return tick.carry, tick.carry_seq
-        rows = slice(tick.start, tick.end)
-        here = tuple(column[rows] for column in arrays[:5])
-        seq = arrays[5][rows]
+        here = slice(tick.start, tick.end)
+        columns = tuple(column[here] for column in rows.columns)
+        seq = rows.seq[here]
         if tick.carry is None:
-            return here, seq
-        return tuple(np.concatenate(pair) for pair in zip(tick.carry, here)), tick.carry_seq + seq
+            return columns, seq
+        return tuple(np.concatenate(pair) for pair in zip(tick.carry, columns)), tick.carry_seq + seq
 
-    def _run_tick(self, suit: str, state: _SuitState, tag: Any, arrays: Any) -> Tick:
+    def _run_tick(self, suit: str, state: _SuitState, tag: Any, rows: _Rows | None) -> Tick:
         open_tick, state.tick = state.tick, None
-        (gyr, acc, mag, mag_valid, t_ns), seq = self._tick_rows(open_tick, arrays)
-        index = np.array(open_tick.indices)
-        last = state.last_t_ns[index]
-        restarted = last < 0
-        dt = np.where(restarted, 0.0, (t_ns - last) * 1e-9)
+        (gyr, acc, mag, mag_valid, t_ns, index, dt, restarted), seq = self._tick_rows(open_tick, rows)
         started = time.perf_counter()
         q, rate, cov_trace = state.bank.update(index, gyr, acc, mag, dt, mag_valid)
         self.bank_s += time.perf_counter() - started
         self.ticks += 1
         q = np.asarray(q, dtype=float)
-        state.last_t_ns[index] = t_ns
         state.q_E_S[index] = q
         state.present[index] = True
         tick = Tick()
@@ -341,17 +369,33 @@ def _decode_samples(payloads: list[Any]) -> list[Any]:
         return samples
 
 
-def _sample_arrays(samples: list[Any]) -> tuple:
-    """gyr, acc, mag (n, 3), mag_valid (n,), t_ns (n,) int64 as contiguous arrays, and seq (a list)."""
+def _rows(state: _SuitState, samples: list[Any], index: list[int], positions: list[int]) -> _Rows:
+    """A suit's samples of a batch as _Rows; dt and restarted from the sample before of the same
+    segment (in this batch, else ``state.last_t_ns``, which then moves on to this batch's last)."""
     flat = np.array([s.gyr + s.acc + (s.mag if s.mag is not None else _NAN3) for s in samples], dtype=float).reshape(-1, 9)
-    return (
+    t_list = [s.t_ns for s in samples]
+    t_ns = np.array(t_list, dtype=np.int64)
+    segment = np.array(index, dtype=np.intp)
+    # The previous time of each row's segment: sort by segment (stable), look one row back.
+    order = np.argsort(segment, kind="stable")
+    sorted_segment, sorted_t = segment[order], t_ns[order]
+    same = sorted_segment[1:] == sorted_segment[:-1]
+    last = np.empty_like(t_ns)
+    last[order] = np.concatenate([state.last_t_ns[sorted_segment[:1]], np.where(same, sorted_t[:-1], state.last_t_ns[sorted_segment[1:]])])
+    newest = np.append(~same, True)  # the last row of each segment
+    state.last_t_ns[sorted_segment[newest]] = sorted_t[newest]
+    restarted = last < 0
+    columns = (
         np.ascontiguousarray(flat[:, 0:3]),
         np.ascontiguousarray(flat[:, 3:6]),
         np.ascontiguousarray(flat[:, 6:9]),
         np.array([s.mag is not None and not s.flags & messages.FLAG_MAG_INVALID for s in samples], dtype=bool),
-        np.array([s.t_ns for s in samples], dtype=np.int64),
-        [s.seq for s in samples],
+        t_ns,
+        segment,
+        np.where(restarted, 0.0, (t_ns - last) * 1e-9),
+        restarted,
     )
+    return _Rows(columns, [s.seq for s in samples], t_list, index, positions)
 
 
 def _outputs(ticks: list[Tick]) -> list[Output]:

@@ -81,6 +81,20 @@ class _Route:
         self.publisher.undeclare()
 
 
+class _Routes(dict):
+    """channel id -> route, each made on first use by ``make``; a channel not defined yet is asked again."""
+
+    def __init__(self, make: Any, channels: dict[int, Any]):
+        super().__init__()
+        self._make, self._channels = make, channels
+
+    def __missing__(self, channel_id: int) -> _Route | None:
+        route = self._make(channel_id)
+        if channel_id in self._channels:
+            self[channel_id] = route
+        return route
+
+
 class Replayer:
     """One replay of one file; ``run(stop)`` until the end (or ``stop``)."""
 
@@ -121,7 +135,7 @@ class Replayer:
         self.published = 0  # messages sent out (to the bus, or dropped because no subscriber matched)
         self.unheard = 0  # of those, the ones no subscriber matched
         self.position_ns = 0  # log time of the last message sent, relative to start_time
-        self._routes: dict[int, _Route | None] = {}  # channel id -> route (None: not replayed)
+        self._routes = _Routes(self._route, contents.channels)  # channel id -> route (None: not replayed)
         self._by_key: dict[str, _Route] = {}
         self._outputs: dict[str, tuple[list[_Route | None], _Route]] = {}  # suit -> orientation routes by segment, pose
         self._commands: collections.deque[messages.Command] = collections.deque()
@@ -144,7 +158,7 @@ class Replayer:
         self._command_subscriber = self.session.declare_subscriber(bus.control_key("command"), self._on_command)
         # Declare every publisher now: a declaration in the timed loop would delay its message.
         for channel_id in list(self.recording.contents.channels):
-            self._route(channel_id)
+            self._routes[channel_id]  # noqa: B018 - made now, out of the timed loop
         if self.reestimator is not None:
             for suit in self.reestimator.expected_segments:
                 self._output_routes(suit)
@@ -170,9 +184,7 @@ class Replayer:
         return route
 
     def _route(self, channel_id: int) -> _Route | None:
-        """The route of a channel of the file (None: not replayed), made on first use."""
-        if channel_id in self._routes:
-            return self._routes[channel_id]
+        """The route of a channel of the file (None: not replayed, or not defined yet)."""
         channel = self.recording.contents.channels.get(channel_id)
         route = None
         if channel is not None and self._wanted(channel.topic, channel.message_encoding):
@@ -250,13 +262,12 @@ class Replayer:
 
     def _items(self, batch: list[tuple[int, int, int, bytes]], skip_before: int) -> list[tuple[int, _Route, bytes]]:
         """(log_time, route, data) of the batch's messages that are replayed, from ``skip_before`` on."""
-        routes, route_of = self._routes, self._route
-        items = []
-        for channel_id, log_time, _publish_time, data in batch:
-            route = routes[channel_id] if channel_id in routes else route_of(channel_id)
-            if route is not None and log_time >= skip_before:
-                items.append((log_time, route, data))
-        return items
+        routes = self._routes
+        return [
+            (log_time, route, data)
+            for channel_id, log_time, _publish_time, data in batch
+            if (route := routes[channel_id]) is not None and log_time >= skip_before
+        ]
 
     def run(self, stop: threading.Event) -> None:
         """Replay until the end of the file (or forever with loop / hold_at_end) or ``stop``."""
