@@ -14,7 +14,7 @@ import json
 import os
 import struct
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Container, Iterator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -205,10 +205,14 @@ class McapFile:
         return contents
 
     def batches(
-        self, offset: int | None = None, progress: Callable[[int], None] | None = None
+        self,
+        offset: int | None = None,
+        progress: Callable[[int], None] | None = None,
+        channels: Container[int] | None = None,
     ) -> Iterator[list[tuple[int, int, int, bytes]]]:
         """The messages from ``offset`` (a ChunkMark offset; default the start) as lists of
-        (channel id, log_time, publish_time, data), one list per chunk, in file order.
+        (channel id, log_time, publish_time, data), one list per chunk, in file order; only
+        those of ``channels`` (ids) when given.
 
         Channels and schemas met on the way are added to ``contents`` (a scan has seen them all).
         """
@@ -219,12 +223,13 @@ class McapFile:
                 if opened is None:
                     return
                 batch: list[tuple[int, int, int, bytes]] = []
-                _chunk_messages(opened[1], batch.append, remember)
+                _chunk_messages(opened[1], batch.append, remember, channels)
                 if batch:
                     yield batch
             elif opcode == Opcode.MESSAGE:
                 record = self._parse_or_fail(opcode, body, record_offset)
-                yield [(record.channel_id, record.log_time, record.publish_time, record.data)]
+                if channels is None or record.channel_id in channels:
+                    yield [(record.channel_id, record.log_time, record.publish_time, record.data)]
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 remember(self._parse_or_fail(opcode, body, record_offset))
 
@@ -271,9 +276,15 @@ def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
         return None
 
 
-def _chunk_messages(data: bytes, add: Callable[[tuple[int, int, int, bytes]], None], remember: Callable[[Any], None]) -> None:
-    """``add((channel id, log_time, publish_time, data))`` for every message of a decompressed chunk;
-    ``remember(record)`` for its schemas and channels. One struct unpack per message, no record objects."""
+def _chunk_messages(
+    data: bytes,
+    add: Callable[[tuple[int, int, int, bytes]], None],
+    remember: Callable[[Any], None],
+    channels: Container[int] | None = None,
+) -> None:
+    """``add((channel id, log_time, publish_time, data))`` for every message of a decompressed chunk
+    (of ``channels`` only, when given); ``remember(record)`` for its schemas and channels. One
+    struct unpack per message, no record objects."""
     unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
     head, message_head = _RECORD_HEAD.size, _RECORD_HEAD.size + _MESSAGE_HEAD.size
     position, end = 0, len(data)
@@ -282,7 +293,8 @@ def _chunk_messages(data: bytes, add: Callable[[tuple[int, int, int, bytes]], No
         if opcode == _MESSAGE_OPCODE:
             length, channel_id, _sequence, log_time, publish_time = unpack_message(data, position + 1)
             body_end = position + head + length
-            add((channel_id, log_time, publish_time, data[position + message_head : body_end]))
+            if channels is None or channel_id in channels:
+                add((channel_id, log_time, publish_time, data[position + message_head : body_end]))
         else:
             (length,) = unpack_length(data, position + 1)
             body_end = position + head + length

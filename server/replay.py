@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import collections
+import gc
 import logging
 import math
 import os
@@ -146,6 +147,7 @@ class Replayer:
         self._chunk_times = [mark.start_time for mark in contents.chunks]
         self._keep: dict[str, bool] = {}
         self._window_ns = 0  # wall time the last re-estimated stretch took
+        self.started = time.perf_counter()
 
     @property
     def duration_s(self) -> float:
@@ -199,6 +201,10 @@ class Replayer:
         if channel is not None:
             self._routes[channel_id] = route
         return route
+
+    def _all_routed(self) -> bool:
+        """Every channel of the file has its route (so that the reader may drop the others' messages)."""
+        return all(channel_id in self._routes for channel_id in self.recording.contents.channels)
 
     def _output_routes(self, suit: str) -> tuple[list[_Route | None], _Route]:
         """The orientation routes (by segment index) and the pose route of a re-estimated suit."""
@@ -277,7 +283,8 @@ class Replayer:
             if seek_to is not None:
                 target = self.start_time + seek_to
                 offset = self._offset_for(target) if seek_to > 0 else None
-                batches = self.recording.batches(offset)
+                replayed = {channel_id for channel_id, route in self._routes.items() if route is not None}
+                batches = self.recording.batches(offset, channels=replayed if self._all_routed() else None)
                 skip_before, seek_to = target, None
                 if self.reestimator is not None:
                     self.reestimator.reset()
@@ -490,6 +497,15 @@ def run_replay(
         replayer.run(stop if stop is not None else threading.Event())
 
 
+def _run_frozen(replayer: Replayer, stop: threading.Event) -> None:
+    """Run with what was set up moved out of the garbage collector's sight (as the run's stages do):
+    a full collection over the modules and buffers takes 10-20 ms, a stall in the schedule."""
+    gc.collect()
+    gc.freeze()
+    replayer.started = time.perf_counter()
+    replayer.run(stop)
+
+
 def suits_of(path: str) -> list[str]:
     """The suits a recording holds (from its channel topics)."""
     with open_recording(path) as recording:
@@ -545,14 +561,20 @@ def main(args: argparse.Namespace) -> int:
             log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
             try:
                 if args.headless:
-                    replayer.run(stop)
+                    _run_frozen(replayer, stop)
                 else:
                     from margsuit.web.viewer import Viewer
 
                     suits = suits_of(path)
                     with Viewer(session, suits, args.host, args.port, f"replay:{os.path.basename(path)}"):
-                        replayer.run(stop)
+                        _run_frozen(replayer, stop)
             except KeyboardInterrupt:
                 stop.set()
-            log.info("replay finished: %d messages published", replayer.published)
+            took = time.perf_counter() - replayer.started
+            log.info(
+                "replay finished: %d messages published (%d had no subscriber) in %.2f s",
+                replayer.published,
+                replayer.unheard,
+                took,
+            )
     return 0

@@ -479,4 +479,7 @@ def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_the
         middle = recording.contents.chunks[len(batches) // 2]
         tail = [m for batch in recording.batches(middle.offset) for m in batch]
         assert tail == [m for batch in batches[len(batches) // 2 :] for m in batch]
+        # Only the channels asked for.
+        pose = next(c for c, channel in channels.items() if channel.topic.endswith("/pose"))
+        assert [m for batch in recording.batches(channels={pose}) for m in batch] == [m for batch in batches for m in batch if m[0] == pose]
     assert ours == standard

@@ -81,7 +81,8 @@ def wait_for_subscriber(server, key: str) -> None:
 
 
 class StallMeter:
-    """How late this machine wakes a thread that sleeps to 10 ms deadlines, meanwhile (ms)."""
+    """How late this machine wakes a thread that sleeps to 10 ms deadlines, meanwhile (ms): the
+    baseline a replay's schedule is judged against."""
 
     def __init__(self):
         self.lateness: list[float] = []
@@ -126,20 +127,27 @@ def test_speed_1_keeps_the_recorded_schedule(imu_recording, sessions):
     collector = Collector(client, "margsuit/suit0/imu/*")
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
     # This VM's 2 cores are shared with other test runs (a Chromium at raised priority among
-    # them) that stall whole processes for 10-2000 ms; the best of three runs is judged, and
-    # the machine's own stalls meanwhile are reported with a failure.
+    # them) that stall whole processes for 10-200 ms at times. So the tail is judged against a
+    # thread of this process that only sleeps to 10 ms deadlines meanwhile (StallMeter): the
+    # replay must be within 5 ms about as often as that thread wakes within 5 ms; its median
+    # error, its drift and its earliness are judged as they are. Best of three runs.
     seen = []
     for _attempt in range(3):
         error, stalls = schedule_errors(server, collector, imu_recording)
         tenth = len(error) // 10
         within = float(np.mean(np.abs(error) < 5.0))
+        machine = float(np.mean(np.array(stalls.lateness) < 5.0))
+        median = float(np.median(np.abs(error)))
         drift = float(np.median(error[-tenth:]) - np.median(error[:tenth]))
-        seen.append((within, drift, float(error.min()), np.percentile(stalls.lateness, [50, 90, 100]).round(1).tolist()))
-        if within >= 0.8 and drift < 5.0:
+        seen.append(dict(within=within, machine=machine, median=median, drift=drift, earliest=float(error.min())))
+        if within >= machine - 0.1 and median < 1.0 and abs(drift) < 2.0 and error.min() > -2.0:
             break
-    within, drift, earliest, _ = seen[-1]
-    assert within >= 0.8 and drift < 5.0, seen  # 80% within 5 ms of the schedule (95% on a quiet machine), no lag
-    assert earliest > -5.0, seen  # never ahead of the schedule
+    last = seen[-1]
+    # Measured here: within 5 ms 0.01-0.02 below the sleeping thread (worst 0.2 in ~50 runs),
+    # median 0.1-0.5 ms, drift under 1 ms, never more than 0.3 ms ahead.
+    assert last["within"] >= last["machine"] - 0.1, seen
+    assert last["median"] < 1.0 and abs(last["drift"]) < 2.0, seen
+    assert last["earliest"] > -2.0, seen  # never ahead of the schedule
 
 
 def test_replay_state_speed_and_as_fast_as_possible(paced_recording, sessions):
