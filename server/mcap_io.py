@@ -166,8 +166,62 @@ class McapFile:
         elif isinstance(record, Channel):
             contents.channels[record.id] = record
 
-    def scan(self, progress: Callable[[int], None] | None = None) -> Contents:
-        """Read every record once: schemas, channels, metadata, chunk marks, message count."""
+    def scan(self, progress: Callable[[int], None] | None = None, summary: bool = True) -> Contents:
+        """Schemas, channels, metadata, chunk marks, message count: from the summary section of a
+        complete file (its statistics agreeing), else (or with ``summary=False``) by reading every record once."""
+        contents = self._scan_summary() if summary else None
+        if contents is not None:
+            if progress is not None:
+                progress(self.size)
+            self.contents = contents
+            return contents
+        return self._scan_records(progress)
+
+    def _scan_summary(self) -> Contents | None:
+        """Contents from the footer's summary section; None when there is none, or it is damaged or incomplete."""
+        from mcap.reader import SeekingReader
+
+        footer_end = self.size - len(MAGIC)
+        if footer_end < len(MAGIC):
+            return None
+        self._file.seek(footer_end)
+        if self._file.read(len(MAGIC)) != MAGIC:
+            return None  # cut short: no footer
+        try:
+            self._file.seek(0)
+            reader = SeekingReader(self._file, validate_crcs=False)
+            summary = reader.get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            statistics = summary.statistics
+            metadata = list(reader.iter_metadata())
+        except Exception:  # noqa: BLE001 - any damage: read the records instead
+            return None
+        indexes = sorted(summary.chunk_indexes, key=lambda index: index.chunk_start_offset)
+        if (
+            len(indexes) != statistics.chunk_count
+            or len(summary.channels) != statistics.channel_count
+            or len(summary.schemas) != statistics.schema_count
+            or len(metadata) != statistics.metadata_count
+            or any(index.chunk_start_offset + index.chunk_length > footer_end for index in indexes)
+            or sum(_indexed_messages(index) for index in indexes) != statistics.message_count
+        ):
+            return None
+        counted = statistics.message_count > 0
+        return Contents(
+            schemas=dict(summary.schemas),
+            channels=dict(summary.channels),
+            metadata={record.name: dict(record.metadata) for record in metadata},
+            chunks=[ChunkMark(index.chunk_start_offset, index.message_start_time, index.message_end_time) for index in indexes],
+            message_count=statistics.message_count,
+            start_time=statistics.message_start_time if counted else None,
+            end_time=statistics.message_end_time if counted else None,
+            complete=True,
+            valid_bytes=footer_end,
+        )
+
+    def _scan_records(self, progress: Callable[[int], None] | None = None) -> Contents:
+        """Read every record once (a file cut short reads up to its last whole record)."""
         contents = Contents()
         valid = len(MAGIC)
         first: int | None = None
@@ -256,6 +310,14 @@ class McapFile:
                     heads[channel_id] = head
                 if head is not None:
                     yield RecordedMessage(head[0], head[1], head[2], log_time, publish_time, data)
+
+
+def _indexed_messages(index: Any) -> int:
+    """Messages of a chunk by its message index records (one 16-byte entry per message): a count
+    independent of the statistics record."""
+    overhead = _RECORD_HEAD.size + struct.calcsize("<HI")  # a MessageIndex record's head, channel id, array length
+    entries = index.message_index_length - overhead * len(index.message_index_offsets)
+    return entries // 16 if entries % 16 == 0 else -1
 
 
 _UNKNOWN = object()

@@ -483,3 +483,29 @@ def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_the
         pose = next(c for c, channel in channels.items() if channel.topic.endswith("/pose"))
         assert [m for batch in recording.batches(channels={pose}) for m in batch] == [m for batch in batches for m in batch if m[0] == pose]
     assert ours == standard
+
+
+def test_a_complete_file_opens_from_its_summary_as_from_its_records(recorded, tmp_path):
+    path, _, _ = recorded
+
+    def described(contents):
+        channels = {i: (c.topic, c.schema_id, c.message_encoding) for i, c in contents.channels.items()}
+        schemas = {i: (s.name, s.data) for i, s in contents.schemas.items()}
+        chunks = [(m.offset, m.start_time, m.end_time) for m in contents.chunks]
+        return (channels, schemas, chunks, contents.metadata, contents.message_count, contents.start_time, contents.end_time, contents.complete, contents.valid_bytes)
+
+    with open_recording(path) as recording:
+        walked = described(recording.scan(summary=False))
+        assert described(recording.scan()) == walked and walked[7] and walked[4] > 0
+    # A summary whose statistics disagree with its chunk indexes is not trusted.
+    data = bytearray(open(path, "rb").read())
+    footer = len(data) - 8 - 29
+    position = int.from_bytes(data[footer + 9 : footer + 17], "little")  # summary start
+    while data[position] != 0x0B:  # to the Statistics record (message_count comes first)
+        position += 9 + int.from_bytes(data[position + 1 : position + 9], "little")
+    count = int.from_bytes(data[position + 9 : position + 17], "little")
+    data[position + 9 : position + 17] = (count + 1).to_bytes(8, "little")
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    with open_recording(damaged) as recording:
+        assert described(recording.contents) == walked
