@@ -1,14 +1,16 @@
 """Recording and re-estimation benchmarks (issue 7).
 
     python benchmarks/bench_recording.py record [--suits 8] [--rate 100] [--seconds 5]
-    python benchmarks/bench_recording.py reestimate [--seconds 10]
+    python benchmarks/bench_recording.py reestimate [--seconds 10] [--repeats 5]
 
 ``record``: a publisher process sends, per tick, imu and orientation of 15 segments and one
 pose for every suit (pre-encoded payloads, paced at --rate) to a RecorderService in this
 process; reports messages sent, received, written, lost, the file size and the writer's
 largest backlog. ``reestimate``: records one simulated suit (imu + truth) for --seconds,
-then re-estimates it headless (the offline Reestimator, and a full ``--reestimate`` replay at
-speed 0 onto the bus) and reports the multiple of real time.
+then re-estimates it headless: offline (file -> filters + skeleton), a full ``--reestimate``
+replay at speed 0 onto the bus with no subscriber, and the same with a subscriber process
+receiving every message. Each reports the multiple of real time and the time per tick split
+into the filter bank's call and the rest; a bare bank.update is the baseline.
 """
 
 from __future__ import annotations
@@ -116,44 +118,101 @@ def bench_record(suits: int, rate_hz: float, seconds: float) -> None:
     )
 
 
-def bench_reestimate(seconds: float) -> None:
+def _counter(endpoint: str, ready, stop, count) -> None:
+    """A subscriber process: counts every margsuit message until ``stop``."""
+    received = [0]
+    with bus.open_session(connect=[endpoint], listen=[]) as session:
+        subscriber = session.declare_subscriber("margsuit/**", lambda _sample: received.__setitem__(0, received[0] + 1))
+        ready.set()
+        stop.wait(120)
+        count.value = received[0]
+        subscriber.undeclare()
+
+
+def _split(label: str, recorded_s: float, ticks: int, total_s: float, bank_s: float, cpu_s: float) -> None:
+    rest_s = total_s - bank_s
+    print(
+        f"{label}: {recorded_s:g} s of one suit in {total_s:.3f} s = {recorded_s / total_s:.1f} x real time "
+        f"(thread CPU {cpu_s:.3f} s = {recorded_s / cpu_s:.1f} x); "
+        f"per tick {total_s / ticks * 1e3:.3f} ms = bank {bank_s / ticks * 1e3:.3f} ms ({bank_s / total_s:.0%}) "
+        f"+ the rest {rest_s / ticks * 1e3:.3f} ms ({rest_s / total_s:.0%})"
+    )
+
+
+def bench_reestimate(seconds: float, repeats: int) -> None:
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
     from test_recording import record, simulated_messages
 
-    from margsuit.server.reestimate import reestimator_for
-    from margsuit.server.replay import run_replay
+    from margsuit.server.reestimate import reestimate_batches, reestimator_for
+    from margsuit.server.replay import Replayer
 
-    ticks = int(seconds * 100)
+    rate_hz = 100.0
+    ticks = int(seconds * rate_hz)
     path = os.path.join(tempfile.mkdtemp(), "suit.mcap")
     items = [(key, m) for key, m in simulated_messages(ticks, seed=1) if "/imu/" in key or "/truth/" in key]
     record(path, items, paced=False)
-    recorded_s = ticks / 100.0
+    recorded_s = ticks / rate_hz  # sensor time; the unpaced recording's own log times span less
+    print(f"one suit, 15 sensors at {rate_hz:g} Hz, {recorded_s:g} s: {ticks} ticks, {len(items)} messages (imu + truth)")
+    print(f"best of {repeats} runs each; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all")
+
+    def offline() -> tuple[float, float, float]:
+        started, cpu = time.perf_counter(), time.thread_time()
+        with open_recording(path) as recording:
+            estimator = reestimator_for(recording)
+            for _ in reestimate_batches(recording, estimator):
+                pass
+        return time.perf_counter() - started, estimator.bank_s, time.thread_time() - cpu
+
+    def replay(session) -> tuple[float, float, float, int, int]:
+        """Opening the file, declaring the publishers and the replay itself, as the command does them."""
+        started, cpu = time.perf_counter(), time.thread_time()
+        replayer = Replayer(session, path, speed=0.0, reestimate=True)
+        with replayer:
+            replayer.run(threading.Event())
+        took = time.perf_counter() - started
+        return took, replayer.reestimator.bank_s, time.thread_time() - cpu, replayer.published, replayer.unheard
+
+    best = min(offline() for _ in range(repeats))
+    _split("offline (file -> filters + skeleton, no bus)", recorded_s, ticks, *best)
+    endpoint = bus.free_tcp_endpoint()
+    with bus.open_session(listen=[endpoint]) as session:
+        runs = [replay(session) for _ in range(repeats)]
+        took, bank_s, cpu_s, published, unheard = min(runs)
+        _split("replay --reestimate --speed 0, headless, no subscriber", recorded_s, ticks, took, bank_s, cpu_s)
+        print(f"  {published} messages out, {unheard} of them matched no subscriber (not encoded, not put)")
+        context = multiprocessing.get_context("spawn")
+        ready, stop, count = context.Event(), context.Event(), context.Value("q", 0)
+        process = context.Process(target=_counter, args=(endpoint, ready, stop, count))
+        process.start()
+        ready.wait(30)
+        probe = bus.publisher(session, bus.pose_key("suit0"))
+        while not probe.matching_status.matching:
+            time.sleep(0.01)
+        probe.undeclare()
+        runs = [replay(session) for _ in range(repeats)]
+        time.sleep(1.0)
+        stop.set()
+        process.join(30)
+        took, bank_s, cpu_s, published, unheard = min(runs)
+        _split("replay --reestimate --speed 0, a subscriber process on margsuit/**", recorded_s, ticks, took, bank_s, cpu_s)
+        print(f"  {published} messages out per run, {unheard} unheard; the subscriber got {count.value} of {published * repeats}")
     with open_recording(path) as recording:
-        samples = [
-            (m.topic.split("/")[1], m.topic.split("/")[3], messages.decode(messages.ImuSample, m.data))
-            for m in recording.messages()
-            if "/imu/" in m.topic
-        ]
-        estimator = reestimator_for(recording)
-    started = time.perf_counter()
-    for suit, segment, sample in samples:
-        estimator.add(suit, segment, sample)
-    estimator.finish()
-    offline = time.perf_counter() - started
-    print(f"reestimate offline (filters + skeleton, no bus): {recorded_s:g} s of one suit in {offline:.2f} s = {recorded_s / offline:.1f} x real time")
-    with bus.open_session() as session:
-        started = time.perf_counter()
-        run_replay(session, path, speed=0.0, reestimate=True)
-        replayed = time.perf_counter() - started
-    print(f"replay --reestimate --speed 0 headless: {recorded_s:g} s in {replayed:.2f} s = {recorded_s / replayed:.1f} x real time")
-    bank = estimator.suits["suit0"].bank
+        bank = reestimator_for(recording)._suit("suit0").bank
     gyr, acc, mag = np.zeros((15, 3)), np.tile([0.0, 0.0, 9.81], (15, 1)), np.tile([0.0, 20.0, -40.0], (15, 1))
     index, dt, valid = np.arange(15), np.full(15, 0.01), np.ones(15, dtype=bool)
-    started = time.perf_counter()
-    for _ in range(200):
-        bank.update(index, gyr, acc, mag, dt, valid)
-    per_call = (time.perf_counter() - started) / 200
-    print(f"  of which bank.update for 15 sensors: {per_call * 1e3:.2f} ms per tick (limit {1 / per_call / 100:.1f} x real time at 100 Hz)")
+    bank.update(index, gyr, acc, mag, dt, valid)
+    per_call = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        for _ in range(200):
+            bank.update(index, gyr, acc, mag, dt, valid)
+        per_call.append((time.perf_counter() - started) / 200)
+    per_call = min(per_call)
+    print(
+        f"baseline, bank.update alone for 15 sensors: {per_call * 1e3:.3f} ms per call; "
+        f"the bank alone bounds re-estimation at {1 / per_call / rate_hz:.1f} x real time, "
+        f"and 50 x needs bank + rest <= {1e3 / rate_hz / 50:.3f} ms per tick"
+    )
 
 
 def main() -> None:
@@ -165,11 +224,12 @@ def main() -> None:
     rec.add_argument("--seconds", type=float, default=5.0)
     re = sub.add_parser("reestimate")
     re.add_argument("--seconds", type=float, default=10.0)
+    re.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     if args.what == "record":
         bench_record(args.suits, args.rate, args.seconds)
     else:
-        bench_reestimate(args.seconds)
+        bench_reestimate(args.seconds, args.repeats)
 
 
 if __name__ == "__main__":
