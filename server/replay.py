@@ -266,9 +266,12 @@ class Replayer:
         index = bisect.bisect_right(self._chunk_times, target_ns) - 2
         return chunks[max(index, 0)].offset
 
-    def _items(self, batch: list[tuple[int, int, int, bytes]], skip_before: int) -> list[tuple[int, _Route, bytes]]:
-        """(log_time, route, data) of the batch's messages that are replayed, from ``skip_before`` on."""
+    def _items(self, batch: list[tuple[int, int, int, bytes]], skip_before: int, routed: bool) -> list[tuple[int, _Route, bytes]]:
+        """(log_time, route, data) of the batch's messages that are replayed, from ``skip_before`` on.
+        ``routed``: the batch holds only channels with a route (the reader dropped the others)."""
         routes = self._routes
+        if routed and skip_before <= self.start_time:
+            return [(log_time, routes[channel_id], data) for channel_id, log_time, _publish_time, data in batch]
         return [
             (log_time, route, data)
             for channel_id, log_time, _publish_time, data in batch
@@ -284,14 +287,15 @@ class Replayer:
                 target = self.start_time + seek_to
                 offset = self._offset_for(target) if seek_to > 0 else None
                 replayed = {channel_id for channel_id, route in self._routes.items() if route is not None}
-                batches = self.recording.batches(offset, channels=replayed if self._all_routed() else None)
+                routed = self._all_routed()
+                batches = self.recording.batches(offset, channels=replayed if routed else None)
                 skip_before, seek_to = target, None
                 if self.reestimator is not None:
                     self.reestimator.reset()
                 anchor_wall, anchor_log = time.monotonic_ns(), target
             restart = False
             for batch in batches:
-                items = self._items(batch, skip_before)
+                items = self._items(batch, skip_before, routed)
                 count = len(items)
                 ticks_at: dict[int, list] = {}
                 computed = 0 if self.reestimator is not None else count  # items whose re-estimation is done
@@ -359,7 +363,7 @@ class Replayer:
 
     def _send(self, items: list, k: int, last: int, limit: float, ticks_at: dict[int, list]) -> int:
         """Send items k.. up to ``last`` (excluded) whose log time is at most ``limit``; returns the next k."""
-        start = k
+        start, unheard = k, 0
         while k < last:
             log_time, route, data = items[k]
             if log_time > limit and k > start:
@@ -371,11 +375,12 @@ class Replayer:
                     data = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
                 route.publisher.put(data)
             else:
-                self.unheard += 1
-            self.published += 1
-            if k in ticks_at:
+                unheard += 1
+            if ticks_at and k in ticks_at:
                 self._publish_ticks(ticks_at.pop(k))
             k += 1
+        self.published += k - start
+        self.unheard += unheard
         self.position_ns = items[k - 1][0] - self.start_time
         return k
 
