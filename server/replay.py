@@ -46,7 +46,6 @@ RAW_STREAMS = frozenset({"imu", "truth", "status", "calibration"})
 DERIVED_STREAMS = frozenset({"orientation", "pose"})
 STATE_PERIOD_NS = int(1e9 / STATE_HZ)
 COMMAND_POLL_S = 0.05  # s, longest wait before commands are looked at again
-SPIN_S = 0.0005  # s, the last part of a wait is spun for timing precision
 BURST = 256  # messages sent at speed 0 between two looks at the commands
 WINDOW_S = 0.01  # s of wall time re-estimated at once when the replay keeps a schedule
 LOOKAHEAD_NS = 50_000_000  # ns, how far ahead of the schedule re-estimation may run
@@ -354,12 +353,10 @@ class Replayer:
         self._publish_state()
 
     def _wait(self, remaining_s: float) -> None:
-        """Sleep until ``remaining_s`` from now (a command wakes it), the last part spun for precision."""
-        if remaining_s > SPIN_S:
-            if self._wake.wait(min(remaining_s - SPIN_S, COMMAND_POLL_S)):
-                self._wake.clear()
-        else:
-            time.sleep(0)
+        """Sleep until ``remaining_s`` from now, or a command. Not spun: a timed wait wakes 0.1-0.3 ms
+        late here, and spinning the last 0.5 ms (0.1 ms late) takes a core from Zenoh's threads under load."""
+        if self._wake.wait(min(remaining_s, COMMAND_POLL_S)):
+            self._wake.clear()
 
     def _send(self, items: list, k: int, last: int, limit: float, ticks_at: dict[int, list]) -> int:
         """Send items k.. up to ``last`` (excluded) whose log time is at most ``limit``; returns the next k."""

@@ -81,13 +81,24 @@ def wait_for_subscriber(server, key: str) -> None:
 
 
 class StallMeter:
-    """How late this machine wakes a thread that sleeps to 10 ms deadlines, meanwhile (ms): the
-    baseline a replay's schedule is judged against."""
+    """The baseline a replay's schedule is judged against, meanwhile: a thread that sleeps to 10 ms
+    deadlines and puts a probe on the bus each time, from the replay's session to the collector's;
+    ``lateness`` (ms) is each probe's arrival minus its deadline. It rides the same chain (a thread
+    woken on time, Zenoh, the subscriber's thread) on the same cores at the same moment."""
 
-    def __init__(self):
+    KEY = "probe/schedule"
+
+    def __init__(self, server, client):
         self.lateness: list[float] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run)
+        self._publisher = bus.publisher(server, self.KEY)
+        self._subscriber = client.declare_subscriber(self.KEY, self._on_probe)
+        wait_matched(self._publisher)
+
+    def _on_probe(self, sample) -> None:
+        arrived = time.monotonic_ns()
+        self.lateness.append((arrived - int.from_bytes(sample.payload.to_bytes(), "little")) * 1e-6)
 
     def _run(self) -> None:
         due = time.monotonic_ns()
@@ -96,7 +107,7 @@ class StallMeter:
             remaining = (due - time.monotonic_ns()) * 1e-9
             if remaining > 0:
                 time.sleep(remaining)
-            self.lateness.append((time.monotonic_ns() - due) * 1e-6)
+            self._publisher.put(due.to_bytes(8, "little"))
 
     def __enter__(self) -> "StallMeter":
         self._thread.start()
@@ -105,12 +116,15 @@ class StallMeter:
     def __exit__(self, *_exc) -> None:
         self._stop.set()
         self._thread.join()
+        time.sleep(0.05)  # the last probes' way through the bus
+        self._subscriber.undeclare()
+        self._publisher.undeclare()
 
 
-def schedule_errors(server, collector, path: str) -> tuple[np.ndarray, StallMeter]:
+def schedule_errors(server, client, collector, path: str) -> tuple[np.ndarray, StallMeter]:
     """Replay ``path`` at speed 1; arrival minus recorded time of every imu message (ms)."""
     collector.clear()
-    with StallMeter() as stalls:
+    with StallMeter(server, client) as stalls:
         run_replay(server, path, speed=1.0)
     topics, log_times = recorded_log_times(path, "imu")
     wait_until(lambda: len(collector.of("imu")) >= len(log_times))
@@ -127,26 +141,39 @@ def test_speed_1_keeps_the_recorded_schedule(imu_recording, sessions):
     collector = Collector(client, "margsuit/suit0/imu/*")
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
     # This VM's 2 cores are shared with other test runs (a Chromium at raised priority among
-    # them) that stall whole processes for 10-200 ms at times. So the tail is judged against a
-    # thread of this process that only sleeps to 10 ms deadlines meanwhile (StallMeter): the
-    # replay must be within 5 ms about as often as that thread wakes within 5 ms; its median
-    # error, its drift and its earliness are judged as they are. Best of three runs.
+    # them) that stall whole processes for 10-200 ms at times. So the replay is judged against a
+    # probe that only sleeps to 10 ms deadlines and puts a message, over the same bus at the same
+    # moment (StallMeter): within 5 ms about as often, a median error not far above the probe's;
+    # its drift (of the 10th percentile, which stalls leave alone) and earliness as they are.
+    # Best of three runs.
     seen = []
     for _attempt in range(3):
-        error, stalls = schedule_errors(server, collector, imu_recording)
+        error, stalls = schedule_errors(server, client, collector, imu_recording)
         tenth = len(error) // 10
-        within = float(np.mean(np.abs(error) < 5.0))
-        machine = float(np.mean(np.array(stalls.lateness) < 5.0))
-        median = float(np.median(np.abs(error)))
-        drift = float(np.median(error[-tenth:]) - np.median(error[:tenth]))
-        seen.append(dict(within=within, machine=machine, median=median, drift=drift, earliest=float(error.min())))
-        if within >= machine - 0.1 and median < 1.0 and abs(drift) < 2.0 and error.min() > -2.0:
+        probe = np.array(stalls.lateness)
+        result = dict(
+            within=float(np.mean(np.abs(error) < 5.0)),
+            probe_within=float(np.mean(probe < 5.0)),
+            median=float(np.median(np.abs(error))),
+            probe_median=float(np.median(probe) - np.percentile(probe, 5)),
+            drift=float(np.percentile(error[-tenth:], 10) - np.percentile(error[:tenth], 10)),
+            earliest=float(error.min()),
+        )
+        seen.append(result)
+        if (
+            result["within"] >= result["probe_within"] - 0.1
+            and result["median"] < result["probe_median"] + 2.0
+            and abs(result["drift"]) < 2.0
+            and result["earliest"] > -2.0
+        ):
             break
     last = seen[-1]
-    # Measured here: within 5 ms 0.01-0.02 below the sleeping thread (worst 0.2 in ~50 runs),
-    # median 0.1-0.5 ms, drift under 1 ms, never more than 0.3 ms ahead.
-    assert last["within"] >= last["machine"] - 0.1, seen
-    assert last["median"] < 1.0 and abs(last["drift"]) < 2.0, seen
+    # Measured here: within 5 ms 0.0-0.06 below the probe (0.11 at worst with two busy loops on the
+    # cores), median 0.1-0.9 ms (0.3-3.0 ms with the busy loops, the probe's 0.1-2.3 ms), drift
+    # under 0.4 ms, never more than 0.15 ms ahead.
+    assert last["within"] >= last["probe_within"] - 0.1, seen
+    assert last["median"] < last["probe_median"] + 2.0, seen
+    assert abs(last["drift"]) < 2.0, seen
     assert last["earliest"] > -2.0, seen  # never ahead of the schedule
 
 
