@@ -458,3 +458,54 @@ def test_reader_copes_with_a_file_cut_anywhere(recorded, tmp_path):
             assert count == recording.contents.message_count
         assert previous <= count <= total
         previous = count
+
+
+def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_them(tmp_path):
+    path = str(tmp_path / "chunks.mcap")
+    items = [(key, m) for key, m in simulated_messages(250) if "/imu/" in key or "/pose" in key]
+    record(path, items)  # paced: 2.5 s, so several one-second chunks
+    with open(path, "rb") as stream:
+        standard = [
+            (channel.topic, message.log_time, message.publish_time, message.data)
+            for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False)
+        ]
+    with open_recording(path) as recording:
+        batches = list(recording.batches())
+        channels = recording.contents.channels
+        ours = [(channels[c].topic, log, publish, data) for batch in batches for c, log, publish, data in batch]
+        assert len(batches) == len(recording.contents.chunks) >= 3
+        assert [tuple(m)[3:] for m in recording.messages()] == [(log, publish, data) for _, log, publish, data in ours]
+        # From a chunk's offset on: that chunk's messages and all after it.
+        middle = recording.contents.chunks[len(batches) // 2]
+        tail = [m for batch in recording.batches(middle.offset) for m in batch]
+        assert tail == [m for batch in batches[len(batches) // 2 :] for m in batch]
+        # Only the channels asked for.
+        pose = next(c for c, channel in channels.items() if channel.topic.endswith("/pose"))
+        assert [m for batch in recording.batches(channels={pose}) for m in batch] == [m for batch in batches for m in batch if m[0] == pose]
+    assert ours == standard
+
+
+def test_a_complete_file_opens_from_its_summary_as_from_its_records(recorded, tmp_path):
+    path, _, _ = recorded
+
+    def described(contents):
+        channels = {i: (c.topic, c.schema_id, c.message_encoding) for i, c in contents.channels.items()}
+        schemas = {i: (s.name, s.data) for i, s in contents.schemas.items()}
+        chunks = [(m.offset, m.start_time, m.end_time) for m in contents.chunks]
+        return (channels, schemas, chunks, contents.metadata, contents.message_count, contents.start_time, contents.end_time, contents.complete, contents.valid_bytes)
+
+    with open_recording(path) as recording:
+        walked = described(recording.scan(summary=False))
+        assert described(recording.scan()) == walked and walked[7] and walked[4] > 0
+    # A summary whose statistics disagree with its chunk indexes is not trusted.
+    data = bytearray(open(path, "rb").read())
+    footer = len(data) - 8 - 29
+    position = int.from_bytes(data[footer + 9 : footer + 17], "little")  # summary start
+    while data[position] != 0x0B:  # to the Statistics record (message_count comes first)
+        position += 9 + int.from_bytes(data[position + 1 : position + 9], "little")
+    count = int.from_bytes(data[position + 9 : position + 17], "little")
+    data[position + 9 : position + 17] = (count + 1).to_bytes(8, "little")
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    with open_recording(damaged) as recording:
+        assert described(recording.contents) == walked
