@@ -161,10 +161,10 @@ def _declare_channels(session, suit: str, segments: dict[int, str], truth: bool)
     # Truth is encoded and sent only while someone subscribes to it (the viewer, a recording).
     channels.truth_wanted = [publisher.matching_status.matching for publisher in channels.truth]
     for index, publisher in enumerate(channels.truth):
-        def on_matching(status, _index=index) -> None:
-            channels.truth_wanted[_index] = status.matching
+        def on_matching(matching: bool, _index=index) -> None:
+            channels.truth_wanted[_index] = matching
 
-        channels.listeners.append(publisher.declare_matching_listener(on_matching))
+        channels.listeners.append(bus.matching_listener(publisher, on_matching))
     return channels
 
 

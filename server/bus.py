@@ -255,3 +255,13 @@ def subscriber(session: zenoh.Session, key: str, callback, direct: bool = True) 
     if direct:
         return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
     return session.declare_subscriber(key, callback)
+
+
+def matching_listener(publisher: zenoh.Publisher, callback):
+    """Call ``callback(matching: bool)`` whenever subscribers to ``publisher``'s key appear or go.
+
+    Run on Zenoh's own thread (zenoh-python would start a Python thread per listener otherwise).
+    """
+    return publisher.declare_matching_listener(
+        zenoh.handlers.Callback(lambda status: callback(status.matching), indirect=False)
+    )

@@ -69,12 +69,12 @@ class _Route:
         self.publisher = bus.publisher(session, key)
         # Zenoh calls this on every change (and soon after, when a subscriber already matches);
         # the status read now covers the messages sent before that first call.
-        self.listener = self.publisher.declare_matching_listener(self._on_matching)
+        self.listener = bus.matching_listener(self.publisher, self._on_matching)
         if self.publisher.matching_status.matching:
             self.heard = True
 
-    def _on_matching(self, status: Any) -> None:
-        self.heard = status.matching
+    def _on_matching(self, matching: bool) -> None:
+        self.heard = matching
 
     def close(self) -> None:
         self.listener.undeclare()
