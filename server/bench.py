@@ -170,10 +170,10 @@ def main(args: argparse.Namespace) -> int:
     # permitted (its delays are then not counted as the pipeline's); the stages it starts
     # begin at normal scheduling and take the policy of their run.
     probe = scheduling.apply(scheduling.resolve("auto"), reset_on_fork=True)
-    default = scheduling.resolve(args.priority)
+    default = scheduling.resolve(args.priority)  # for the latency runs (a light pipeline)
     policies = ["normal", "realtime"] if default == "realtime" else ["normal"]
     print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run; "
-          f"bench subscriber at {probe} scheduling; default stage scheduling here: {default}")
+          f"bench subscriber at {probe} scheduling")
     baseline = _bus_baseline()
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
@@ -191,11 +191,12 @@ def main(args: argparse.Namespace) -> int:
               f"   [target p99 <= 10 ms, zero loss]")
 
     capacity = 0
-    print(f"capacity, 15 sensors x 100 Hz per suit, {default} stage scheduling:")
+    print(f"capacity, 15 sensors x 100 Hz per suit, --priority {args.priority} (auto: real time up to "
+          f"{scheduling.LIGHT_LOAD:g} samples/s, normal above):")
     print("  suits  samples/s  lost samples  lost poses  lag p50 ms  lag p99 ms  real time")
     for suits in args.suits:
         config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None,
-                           priority=default)
+                           priority=args.priority)
         probe = _measure(config, args.duration)
         lost_orientation, lost_ticks = _losses(probe, config)
         lag50, lag99, _ = _percentiles(probe.pose_lag)

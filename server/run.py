@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 from margsuit import __version__
 from margsuit.server import bus, messages, scheduling
+from margsuit.skeleton.segments import SEGMENTS
 from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.run")
@@ -299,7 +300,7 @@ class Pipeline:
         self.stop_source = SharedFlag(self.context)
         self.stop_rest = SharedFlag(self.context)
         self.processes: dict[str, multiprocessing.Process] = {}
-        self.policy = scheduling.resolve(config.priority)
+        self.policy = scheduling.resolve(config.priority, samples_per_s=config.suits * len(SEGMENTS) * config.rate_hz)
 
     def _spawn(self, name: str, target, stop, **kwargs) -> multiprocessing.Process:
         ready = SharedFlag(self.context)

@@ -7,11 +7,16 @@ Threads inherit the policy of the thread that creates them, so a stage asks befo
 its Zenoh session. The kernel keeps 5 % of every second for other tasks
 (/proc/sys/kernel/sched_rt_runtime_us), so a stage that runs away cannot lock the machine up.
 
+Measured (`margsuit bench`, 2 cores): at one suit at 200 Hz real-time stages cut the p99 from
+38-63 ms to 13-34 ms on a quiet machine and from 78 ms to 23-43 ms beside other jobs; but a
+pipeline near saturation (8 suits) lost hundreds of poses under SCHED_RR (a busy stage keeps
+its core for whole round-robin slices), against none or a few at normal priority. So ``auto``
+asks for real time only for a light pipeline (LIGHT_LOAD samples/s or fewer).
 Tried and dropped: ranking later stages higher (zenoh's runtime threads of a higher-ranked
 stage kept the lower ones off the cores: p99 got worse) and nice levels instead of SCHED_RR.
 
-Policies: ``auto`` (real-time when permitted: root, CAP_SYS_NICE or an rtprio limit; else
-normal), ``realtime`` (required: an error when not permitted), ``normal``.
+Policies: ``auto`` (real-time for a light pipeline when permitted: root, CAP_SYS_NICE or an
+rtprio limit; else normal), ``realtime`` (required: an error when not permitted), ``normal``.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from margsuit.errors import UserError
 
 POLICIES = ("auto", "realtime", "normal")
 RT_PRIORITY = 10  # of 1-99: above every ordinary task, below the kernel's own real-time threads
+LIGHT_LOAD = 3000.0  # samples/s: one suit of 15 sensors at 200 Hz
 
 
 def realtime_permitted() -> bool:
@@ -37,11 +43,14 @@ def realtime_permitted() -> bool:
     return True
 
 
-def resolve(policy: str) -> str:
-    """The policy stages will apply, ``realtime`` or ``normal``; UserError for a bad request."""
+def resolve(policy: str, samples_per_s: float = 0.0) -> str:
+    """The policy stages will apply, ``realtime`` or ``normal``; UserError for a bad request.
+
+    ``samples_per_s``: the pipeline's expected load, for ``auto``.
+    """
     if policy not in POLICIES:
         raise UserError(f"unknown priority {policy!r}: choose one of {', '.join(POLICIES)}")
-    if policy == "normal":
+    if policy == "normal" or (policy == "auto" and samples_per_s > LIGHT_LOAD):
         return "normal"
     if realtime_permitted():
         return "realtime"

@@ -341,6 +341,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if not args.connect and not args.listen:
         raise UserError("give --connect ENDPOINT (the run to join) or --listen ENDPOINT (for `run --connect`)")
+    # A worker does not know its load: auto is real time (a worker's share of a light pipeline).
     policy = scheduling.apply(scheduling.resolve(args.priority))  # before the session's threads start
     log.info("worker at %s scheduling", policy)
     stop = threading.Event()

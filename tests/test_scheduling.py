@@ -81,3 +81,16 @@ def test_an_unknown_priority_is_refused(run_cli, endpoint):
     result = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--priority", "fastest")
     assert result.returncode == 2
     assert "--priority" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_auto_is_real_time_for_a_light_pipeline_only():
+    light = scheduling.resolve("auto", samples_per_s=scheduling.LIGHT_LOAD)
+    assert light == ("realtime" if scheduling.realtime_permitted() else "normal")
+    assert scheduling.resolve("auto", samples_per_s=scheduling.LIGHT_LOAD + 1) == "normal"
+    assert scheduling.resolve("normal") == "normal"
+
+
+def test_a_run_says_which_scheduling_auto_chose(endpoint, run_cli):
+    heavy = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--suits", "3", timeout=90)
+    assert heavy.returncode == 0, heavy.stderr[-3000:]
+    assert "(normal scheduling)" in heavy.stderr, heavy.stderr[-3000:]
