@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from margsuit.server import bus, messages
+from margsuit.server import bus, messages, scheduling
 from margsuit.server.messages import CalibrationRecord, Command, Orientation, Pose
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import (
@@ -110,8 +110,10 @@ class PoseService:
         self._subscribers: list[zenoh.Subscriber] = []
         self._flusher: threading.Thread | None = None
         self._stop = threading.Event()
+        self._realtime = False  # set on entry: yield after each pose only under real-time scheduling
 
     def __enter__(self) -> "PoseService":
+        self._realtime = scheduling.current() == "realtime"
         self._subscribers.append(bus.subscriber(self.session, "margsuit/*/orientation/*", self._on_orientation))
         self._subscribers.append(self.session.declare_subscriber("margsuit/*/command", self._on_command))
         self._flusher = threading.Thread(target=self._flush_loop, name="pose-flush", daemon=True)
@@ -157,8 +159,8 @@ class PoseService:
         with self.lock:
             suit = self._suit(suit_name)
             emitted = self._ingest(suit, index, message)
-        if emitted:
-            os.sched_yield()  # under real-time scheduling: let the stages that feed us run (server/worker.py)
+        if emitted and self._realtime:
+            os.sched_yield()  # let the stages that feed us run (server/worker.py)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         suit_name = str(sample.key_expr).split("/")[1]

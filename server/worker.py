@@ -290,6 +290,7 @@ class Worker:
         next_status = time.monotonic()
         next_rebalance = time.monotonic()
         seq = 0
+        realtime = scheduling.current() == "realtime"
         try:
             while not stop.is_set():
                 now = time.monotonic()
@@ -306,9 +307,10 @@ class Worker:
                     started = time.perf_counter()
                     self.process(batch)
                     self.counters.busy_s += time.perf_counter() - started
-                    # Under real-time scheduling a thread that always has work would keep its core
-                    # for a whole 100 ms round-robin slice; hand it to the stages downstream.
-                    os.sched_yield()
+                    if realtime:
+                        # A real-time thread that always has work would keep its core for a whole
+                        # 100 ms round-robin slice; hand it to the stages downstream.
+                        os.sched_yield()
         finally:
             self.stopping = True
             for key in list(self.segments):
