@@ -149,6 +149,22 @@ def _echo(endpoint: str, ready) -> None:
         subscriber.undeclare()
 
 
+def _sleeper_lateness(duration_s: float, period_s: float = 0.005) -> np.ndarray:
+    """How late a bare process wakes from sleeps to 5 ms deadlines (s): the machine's own floor.
+
+    The simulator publishes each sample after such a sleep, so no pipeline latency measured from
+    the sample's slot time can have a shorter tail than this.
+    """
+    start = time.monotonic()
+    late = []
+    for i in range(1, int(duration_s / period_s)):
+        delay = start + i * period_s - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        late.append(time.monotonic() - (start + i * period_s))
+    return np.array(late)
+
+
 def _percentiles(values) -> tuple[float, float, float]:
     values = np.asarray(values) * 1e3
     if values.size == 0:
@@ -177,6 +193,9 @@ def main(args: argparse.Namespace) -> int:
     baseline = _bus_baseline()
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
+    w50, w99, wmax = _percentiles(_sleeper_lateness(min(args.duration, 8.0)))
+    print(f"floor: a bare thread ({probe} scheduling) sleeping to 5 ms deadlines wakes late by p50 {w50:.2f} ms  "
+          f"p99 {w99:.2f} ms  max {wmax:.2f} ms")
 
     print("latency, 1 suit at 200 Hz, from a sample's publication (its slot time, when the simulator publishes it;")
     print("a source that wakes late counts against the pipeline) to the pose: at the bench | published, ms:")
