@@ -165,6 +165,19 @@ def _sleeper_lateness(duration_s: float, period_s: float = 0.005) -> np.ndarray:
     return np.array(late)
 
 
+def _pauses(duration_s: float, threshold_s: float = 0.002) -> np.ndarray:
+    """Gaps a thread that never sleeps sees in the clock (s): times the machine did not run it."""
+    gaps = []
+    end = time.monotonic() + duration_s
+    last = time.monotonic()
+    while last < end:
+        now = time.monotonic()
+        if now - last > threshold_s:
+            gaps.append(now - last)
+        last = now
+    return np.array(gaps)
+
+
 def _percentiles(values) -> tuple[float, float, float]:
     values = np.asarray(values) * 1e3
     if values.size == 0:
@@ -196,6 +209,9 @@ def main(args: argparse.Namespace) -> int:
     w50, w99, wmax = _percentiles(_sleeper_lateness(min(args.duration, 8.0)))
     print(f"floor: a bare thread ({probe} scheduling) sleeping to 5 ms deadlines wakes late by p50 {w50:.2f} ms  "
           f"p99 {w99:.2f} ms  max {wmax:.2f} ms")
+    pauses = _pauses(4.0)
+    print(f"floor: a thread that never sleeps was not run for {len(pauses)} spells over 2 ms in 4 s, the longest "
+          f"{pauses.max() * 1e3 if pauses.size else 0.0:.1f} ms (pauses of the machine itself)")
 
     print("latency, 1 suit at 200 Hz, from a sample's publication (its slot time, when the simulator publishes it;")
     print("a source that wakes late counts against the pipeline) to the pose: at the bench | published, ms:")
