@@ -2,8 +2,10 @@
 
 Latency: a sample's publication to the arrival of the pose that contains it at the bench's own
 subscriber, p50/p99/max, at one suit at 200 Hz. The simulator stamps a sample with the wall time
-of its slot and publishes it then, so the latency is pose arrival - the sample's t_ns (a source
-that wakes late counts against the pipeline). Measured under normal and, where permitted,
+of its slot and publishes it then, so one latency is pose arrival - the sample's t_ns (a source
+that wakes late counts against the pipeline); the other takes the publication as the sample's
+arrival at the bench's imu subscriber (what the bus saw; the source's wake-up is not counted).
+Measured under normal and, where permitted,
 real-time stage scheduling (server/scheduling.py), in the same run. The baseline is the bare bus
 (one hop of a message of the same size between two processes), measured in the same run, and
 the pipeline's figures are printed as ratios to it. Capacity: the largest number of simulated
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from margsuit.server import bus, messages, scheduling
-from margsuit.server.messages import Orientation, Pose
+from margsuit.server.messages import ImuSample, Orientation, Pose
 from margsuit.server.run import Pipeline, RunConfig
 
 REALTIME_P99_S = 0.100
@@ -37,6 +39,8 @@ class Probe:
     """What the bench's subscriber saw during one run."""
 
     pose_latency: list[float] = field(default_factory=list)  # s, the sample's slot time -> pose arrival
+    bus_latency: list[float] = field(default_factory=list)  # s, the sample's arrival at the bench -> pose arrival
+    imu_arrivals: dict[tuple[str, int], list[int]] = field(default_factory=dict)  # (suit, t_ns) -> arrival ns
     pose_lag: list[float] = field(default_factory=list)  # s, pose publication (source_ns) - sensor time
     pose_ticks: dict[str, set[int]] = field(default_factory=dict)
     orientation_seqs: dict[str, list[int]] = field(default_factory=dict)
@@ -44,8 +48,12 @@ class Probe:
     start_ns: int = 0  # samples before this sensor time are warm-up
 
 
-def _measure(config: RunConfig, duration_s: float) -> Probe:
-    """Run the pipeline headless for ``duration_s`` and probe it."""
+def _measure(config: RunConfig, duration_s: float, samples: bool = False) -> Probe:
+    """Run the pipeline headless for ``duration_s`` and probe it.
+
+    With ``samples`` the bench also subscribes to every imu stream and times each pose from the
+    arrival of the samples it contains (their publication as seen on the bus).
+    """
     endpoint = bus.free_tcp_endpoint()
     probe = Probe()
     with bus.open_session(listen=[endpoint]) as session:
@@ -56,21 +64,32 @@ def _measure(config: RunConfig, duration_s: float) -> Probe:
                 with probe.lock:
                     probe.orientation_seqs.setdefault(key, []).append(message.seq)
 
+        def on_imu(sample):
+            now = time.time_ns()
+            suit = str(sample.key_expr).split("/")[1]
+            t_ns = messages.decode(ImuSample, sample.payload.to_bytes()).t_ns
+            with probe.lock:
+                probe.imu_arrivals.setdefault((suit, t_ns), []).append(now)
+
         def on_pose(sample):
             now = time.time_ns()
             suit = str(sample.key_expr).split("/")[1]
             message = messages.decode(Pose, sample.payload.to_bytes())
-            if message.t_ns < probe.start_ns:
-                return
             with probe.lock:
+                arrivals = probe.imu_arrivals.pop((suit, message.t_ns), ())
+                if message.t_ns < probe.start_ns:
+                    return
                 probe.pose_ticks.setdefault(suit, set()).add(message.t_ns)
                 probe.pose_lag.append((message.source_ns - message.t_ns) * 1e-9)
                 probe.pose_latency.append((now - message.t_ns) * 1e-9)
+                probe.bus_latency.extend((now - arrival) * 1e-9 for arrival in arrivals)
 
         subscribers = [
             bus.subscriber(session, "margsuit/*/orientation/*", on_orientation),
             bus.subscriber(session, "margsuit/*/pose", on_pose),
         ]
+        if samples:
+            subscribers.append(bus.subscriber(session, "margsuit/*/imu/*", on_imu))
         pipeline = Pipeline(config, endpoint)
         try:
             probe.start_ns = time.time_ns() + int(1e18)  # ignore everything until warm-up ends
@@ -213,17 +232,22 @@ def main(args: argparse.Namespace) -> int:
     print(f"floor: a thread that never sleeps was not run for {len(pauses)} spells over 2 ms in 4 s, the longest "
           f"{pauses.max() * 1e3 if pauses.size else 0.0:.1f} ms (pauses of the machine itself)")
 
-    print("latency, 1 suit at 200 Hz, from a sample's publication (its slot time, when the simulator publishes it;")
-    print("a source that wakes late counts against the pipeline) to the pose: at the bench | published, ms:")
+    print("latency, 1 suit at 200 Hz, from a sample's publication to the pose that contains it, ms. Publication as")
+    print("  slot: the sample's slot time, when the simulator should publish it (a source waking late counts against it);")
+    print("  bus: the sample's arrival at the bench's subscriber (its publication as seen on the bus);")
+    print("  and the pose's own publication stamp - slot time (no bench subscriber in the path):")
     for policy in policies:
         config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy)
-        probe = _measure(config, args.duration)
+        probe = _measure(config, args.duration, samples=True)
         p50, p99, pmax = _percentiles(probe.pose_latency)
+        q50, q99, qmax = _percentiles(probe.bus_latency)
         s50, s99, smax = _percentiles(probe.pose_lag)
         lost_orientation, lost_ticks = _losses(probe, config)
-        print(f"  {policy:8s} stages: p50 {p50:.2f} ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ({p99 / b99:.1f}x bus)  max {pmax:.2f}"
-              f" | p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples, {lost_ticks} poses"
+        print(f"  {policy:8s} stages: slot p50 {p50:.2f} ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ({p99 / b99:.1f}x bus)  max {pmax:.2f}")
+        print(f"  {'':8s}         bus  p50 {q50:.2f} ({q50 / b50:.1f}x bus)  p99 {q99:.2f} ({q99 / b99:.1f}x bus)  max {qmax:.2f}"
               f"   [target p99 <= 10 ms, zero loss]")
+        print(f"  {'':8s}         pose stamp p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples,"
+              f" {lost_ticks} poses")
 
     capacity = 0
     print(f"capacity, 15 sensors x 100 Hz per suit, --priority {args.priority} (auto: real time up to "
