@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import msgspec
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -71,6 +72,36 @@ class ChunkMark:
     offset: int
     start_time: int
     end_time: int
+
+
+class MessageBlock:
+    """The messages of one chunk (or one loose message record) in file order, as arrays over the
+    chunk's decompressed bytes: no Python object per message until one is asked for."""
+
+    __slots__ = ("data", "channel", "log_time", "publish_time", "start", "end")
+
+    def __init__(self, data: bytes, channel: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray, start: np.ndarray, end: np.ndarray):
+        self.data = data
+        self.channel = channel  # (n,) int64 channel ids
+        self.log_time = log_time  # (n,) int64 ns
+        self.publish_time = publish_time  # (n,) int64 ns
+        self.start, self.end = start, end  # (n,) int64: message i's data is data[start[i]:end[i]]
+
+    def __len__(self) -> int:
+        return len(self.channel)
+
+    def payload(self, row: int) -> bytes:
+        return self.data[self.start[row] : self.end[row]]
+
+    def payloads(self, rows: Any = None) -> list[bytes]:
+        """The data of the messages ``rows`` (default all), as bytes."""
+        data = self.data
+        start, end = (self.start, self.end) if rows is None else (self.start[rows], self.end[rows])
+        return [data[a:b] for a, b in zip(start.tolist(), end.tolist())]
+
+    def take(self, rows: Any) -> MessageBlock:
+        """The messages ``rows`` (an index array or a boolean mask) as a block."""
+        return MessageBlock(self.data, self.channel[rows], self.log_time[rows], self.publish_time[rows], self.start[rows], self.end[rows])
 
 
 @dataclass
@@ -287,6 +318,46 @@ class McapFile:
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 remember(self._parse_or_fail(opcode, body, record_offset))
 
+    def blocks(
+        self,
+        offset: int | None = None,
+        progress: Callable[[int], None] | None = None,
+        channels: Container[int] | None = None,
+    ) -> Iterator[MessageBlock]:
+        """``batches`` as MessageBlocks (the same messages, in the same order): a chunk's message
+        heads are read from its message index records (one 16-byte entry per message, after the
+        chunk) in a few numpy operations, or by walking the chunk when they are missing (a file cut
+        short) or do not match it. Channels defined inside a chunk are not looked at when its
+        index is used: call after ``scan``, which has seen them all."""
+        wanted = None if channels is None else np.fromiter(channels, dtype=np.int64)
+        remember = lambda record: self._remember(record, self.contents)  # noqa: E731
+        chunk: bytes | None = None  # a chunk record whose message indexes are being gathered
+        indexes: list[bytes] = []
+        for record_offset, opcode, body in self._top_level(len(MAGIC) if offset is None else offset, progress):
+            if chunk is not None and opcode != Opcode.MESSAGE_INDEX:
+                block = _chunk_block(chunk, indexes, wanted, remember)
+                chunk, indexes = None, []
+                if block is None:
+                    return
+                if len(block):
+                    yield block
+            if opcode == Opcode.CHUNK:
+                chunk = body
+            elif opcode == Opcode.MESSAGE_INDEX:
+                if chunk is not None:
+                    indexes.append(body)
+            elif opcode == Opcode.MESSAGE:
+                record = self._parse_or_fail(opcode, body, record_offset)
+                if channels is None or record.channel_id in channels:
+                    one = lambda value: np.array([value], dtype=np.int64)  # noqa: E731
+                    yield MessageBlock(record.data, one(record.channel_id), one(record.log_time), one(record.publish_time), one(0), one(len(record.data)))
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                remember(self._parse_or_fail(opcode, body, record_offset))
+        if chunk is not None:
+            block = _chunk_block(chunk, indexes, wanted, remember)
+            if block is not None and len(block):
+                yield block
+
     def messages(
         self,
         offset: int | None = None,
@@ -327,6 +398,93 @@ _MESSAGE_RECORD = struct.Struct("<QHIQQ")  # a message record after its opcode: 
 _LENGTH = struct.Struct("<Q")
 _MESSAGE_OPCODE = int(Opcode.MESSAGE)
 _SCHEMA_OR_CHANNEL = (int(Opcode.SCHEMA), int(Opcode.CHANNEL))
+
+
+# A message record's head as it lies in a chunk: opcode, record length, channel, sequence, log and publish time.
+_HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
+_INDEX_HEAD = struct.Struct("<HI")  # a MessageIndex record: channel id, byte length of its (log_time, offset) entries
+
+
+def _chunk_block(body: bytes, indexes: list[bytes], wanted: np.ndarray | None, remember: Callable[[Any], None]) -> MessageBlock | None:
+    """The messages of a chunk record (of the ``wanted`` channels), None when it is damaged."""
+    opened = _open_chunk(body)
+    if opened is None:
+        return None
+    data = opened[1]
+    offsets = _indexed_offsets(indexes, wanted)
+    block = None if offsets is None else _block_at(data, offsets, check=True)
+    if block is None:  # no (usable) index: walk the chunk
+        block = _block_at(data, _walk_chunk(data, remember), check=False)
+        if wanted is not None:
+            block = block.take(np.isin(block.channel, wanted))
+    return block
+
+
+def _indexed_offsets(indexes: list[bytes], wanted: np.ndarray | None) -> np.ndarray | None:
+    """Offsets (in file order) of the messages of the wanted channels by the chunk's message
+    index records; None when there are none or one is malformed."""
+    if not indexes:
+        return None
+    parts = []
+    for body in indexes:
+        if len(body) < _INDEX_HEAD.size:
+            return None
+        channel, length = _INDEX_HEAD.unpack_from(body)
+        if length % 16 or _INDEX_HEAD.size + length > len(body):
+            return None
+        if wanted is None or channel in wanted:
+            entries = np.frombuffer(body, dtype="<u8", count=length // 8, offset=_INDEX_HEAD.size)
+            parts.append(entries[1::2])
+    offsets = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, dtype=np.int64)
+    offsets.sort()
+    return offsets
+
+
+def _walk_chunk(data: bytes, remember: Callable[[Any], None]) -> np.ndarray:
+    """Offsets of the message records of a decompressed chunk, by walking its record heads; its
+    schemas and channels to ``remember``."""
+    unpack_length = _LENGTH.unpack_from
+    head = _RECORD_HEAD.size
+    offsets = []
+    add = offsets.append
+    position, end = 0, len(data)
+    while position + head <= end:
+        opcode = data[position]
+        (length,) = unpack_length(data, position + 1)
+        if opcode == _MESSAGE_OPCODE:
+            add(position)
+        elif opcode in _SCHEMA_OR_CHANNEL:
+            remember(_parse(opcode, data[position + head : position + head + length]))
+        position += head + length
+    return np.array(offsets, dtype=np.int64)
+
+
+def _block_at(data: bytes, offsets: np.ndarray, check: bool) -> MessageBlock | None:
+    """The message records at ``offsets`` of a decompressed chunk as a block, their heads read in
+    one gather. ``check``: None unless every offset holds a whole message record (an index that
+    does not match the chunk); records cut at the chunk's end are dropped either way."""
+    size = _HEAD_DTYPE.itemsize
+    whole = offsets + size <= len(data)
+    if not whole.all():
+        if check:
+            return None
+        offsets = offsets[whole]
+    view = np.frombuffer(data, dtype=np.uint8)
+    heads = view[offsets[:, None] + np.arange(size)].view(_HEAD_DTYPE).reshape(-1)
+    end = offsets + _RECORD_HEAD.size + heads["length"].astype(np.int64)
+    fits = (end <= len(data)) & (heads["length"] >= _MESSAGE_HEAD.size)
+    if check and not (fits.all() and (heads["opcode"] == _MESSAGE_OPCODE).all()):
+        return None
+    if not fits.all():
+        offsets, heads, end = offsets[fits], heads[fits], end[fits]
+    return MessageBlock(
+        data,
+        heads["channel"].astype(np.int64),
+        heads["log_time"].astype(np.int64),
+        heads["publish_time"].astype(np.int64),
+        offsets + size,
+        end,
+    )
 
 
 def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
