@@ -18,8 +18,15 @@ request (``Tick.orientations``, ``Tick.pose``), so that no one pays for those no
 from __future__ import annotations
 
 import bisect
+import collections
+import itertools
 import logging
+import multiprocessing
+import os
+import pickle
+import signal
 import time
+import weakref
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,6 +44,8 @@ log = logging.getLogger(__name__)
 DEFAULT_FILTER = "marins"
 WORKER_ID = "reestimate"
 CALIBRATION = -1  # segment index of a feed event that is a calibration record
+PIECE = 1024  # messages of a chunk submitted at once when the banks run in parallel (~30-70 ticks of one suit)
+AHEAD = 3  # pieces submitted before the oldest is collected
 _NAN3 = (float("nan"),) * 3
 
 
@@ -65,7 +74,7 @@ class Tick:
 
     __slots__ = (
         "suit", "tag", "t_ns", "pose_seq", "index", "sample_t_ns", "seq", "q", "rate", "cov_trace", "restarted",
-        "q_E_S", "present", "calibration", "q_E_B", "positions", "angles",
+        "q_E_S", "present", "calibration", "q_E_B", "positions", "angles", "inputs",
     )  # fmt: skip
 
     def orientations(self) -> list[tuple[str, Orientation]]:
@@ -106,6 +115,233 @@ class Tick:
         )
 
 
+@dataclass
+class Pending:
+    """A submitted batch: its closed ticks (filter outputs to come) and what ``collect`` needs."""
+
+    ticks: list[Tick]
+    events: Sequence[Event] | None
+    sort: bool
+    token: int
+
+
+def can_run_in_parallel() -> bool:
+    """Whether the banks get a process of their own: at least 2 cores to run on, and fork to start
+    it in milliseconds (spawn would take 0.2-0.3 s to import numpy and the filters again)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    return cores >= 2 and "fork" in multiprocessing.get_all_start_methods()
+
+
+Job = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # suit, index, gyr, acc, mag, dt, mag_valid
+
+
+def _run_jobs(banks: dict[str, Any], make: Any, jobs: Sequence[Job]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One bank.update per job, in order (a bank per suit, made on first use): q, rate and
+    cov_trace of all the jobs' rows, and the seconds spent inside the banks."""
+    rows = sum(len(job[1]) for job in jobs)
+    q, rate, trace = np.empty((rows, 4)), np.empty((rows, 3)), np.empty(rows)
+    spent, row = 0.0, 0
+    clock = time.perf_counter
+    for suit, index, gyr, acc, mag, dt, mag_valid in jobs:
+        bank = banks.get(suit)
+        if bank is None:
+            bank = banks[suit] = make()
+        started = clock()
+        out = bank.update(index, gyr, acc, mag, dt, mag_valid)
+        spent += clock() - started
+        end = row + len(index)
+        q[row:end], rate[row:end], trace[row:end] = out
+        row = end
+    return q, rate, trace, spent
+
+
+def _jobs(ticks: Sequence[Tick]) -> list[Job]:
+    jobs = [(tick.suit, tick.index, *tick.inputs) for tick in ticks]
+    for tick in ticks:
+        tick.inputs = None
+    return jobs
+
+
+class _LocalBanks:
+    """The filter banks in this process: a batch runs as it is submitted."""
+
+    def __init__(self, filter_name: str):
+        from margsuit.estimator import make_bank
+
+        self._make = lambda: make_bank(filter_name, len(SEGMENTS))
+        self.banks: dict[str, Any] = {}
+        self.bank_s = 0.0
+        self._done: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._next = 0
+
+    def submit(self, ticks: Sequence[Tick]) -> int:
+        *out, spent = _run_jobs(self.banks, self._make, _jobs(ticks))
+        self.bank_s += spent
+        token, self._next = self._next, self._next + 1
+        self._done[token] = tuple(out)
+        return token
+
+    def results(self, token: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._done.pop(token)
+
+    def reset(self) -> None:
+        self.banks.clear()
+        self._done.clear()
+
+    def close(self) -> None:
+        self.reset()
+
+
+class _BankProcess:
+    """The filter banks in a process of their own, forked (the modules already loaded), fed a
+    batch of ticks at a time over a pipe as concatenated arrays; results come back in order over
+    another. The bank calls and their inputs are those of _LocalBanks, so are the results, bit for
+    bit. At most a pipe's capacity of requests is in flight, so that a send never waits on a bank
+    process that is itself waiting for its replies to be read."""
+
+    def __init__(self, filter_name: str):
+        context = multiprocessing.get_context("fork")
+        request_reader, self._requests = context.Pipe(duplex=False)
+        self._replies, reply_writer = context.Pipe(duplex=False)
+        self._capacity = _widen(self._requests.fileno())
+        _widen(reply_writer.fileno())
+        self._process = context.Process(
+            target=_serve_banks,
+            args=(request_reader, reply_writer, (self._requests, self._replies), filter_name),
+            name="margsuit-reestimate-banks",
+            daemon=True,
+        )
+        self._process.start()
+        request_reader.close()
+        reply_writer.close()
+        self._finalizer = weakref.finalize(self, _end_bank_process, self._requests, self._replies, self._process)
+        self.bank_s = 0.0
+        self._next = 0  # the next token
+        self._in_flight: collections.deque[tuple[int, int]] = collections.deque()  # (token, request bytes), replies come in this order
+        self._in_flight_bytes = 0
+        self._keep_from = 0  # replies of earlier tokens are dropped (a reset came after them)
+        self._done: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def submit(self, ticks: Sequence[Tick]) -> int:
+        token, self._next = self._next, self._next + 1
+        if not ticks:
+            self._done[token] = (np.empty((0, 4)), np.empty((0, 3)), np.empty(0))
+            return token
+        jobs = _jobs(ticks)
+        columns = [np.concatenate(column) for column in list(zip(*jobs))[1:]]
+        lengths = [len(job[1]) for job in jobs]
+        size = self._send(("run", [job[0] for job in jobs], lengths, *columns))
+        self._in_flight.append((token, size))
+        self._in_flight_bytes += size
+        return token
+
+    def results(self, token: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        while token not in self._done:
+            if not self._in_flight:
+                raise RuntimeError(f"re-estimation: batch {token} was never submitted, or dropped by a reset")
+            self._receive()
+        return self._done.pop(token)
+
+    def _receive(self) -> None:
+        try:
+            reply = pickle.loads(self._replies.recv_bytes())
+        except (EOFError, OSError):
+            raise RuntimeError(f"re-estimation: the filter bank process ended (exit code {self._process.exitcode})") from None
+        token, size = self._in_flight.popleft()
+        self._in_flight_bytes -= size
+        if reply[0] != "ok":
+            raise RuntimeError(f"re-estimation: the filter bank process failed: {reply[1]}")
+        self.bank_s += reply[4]
+        if token >= self._keep_from:
+            self._done[token] = reply[1:4]
+
+    def _send(self, message: Any) -> int:
+        payload = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        while self._in_flight and self._in_flight_bytes + len(payload) > self._capacity:
+            self._receive()  # the pipe could fill: wait for the oldest reply first
+        try:
+            self._requests.send_bytes(payload)
+        except OSError:
+            raise RuntimeError(f"re-estimation: the filter bank process ended (exit code {self._process.exitcode})") from None
+        return len(payload)
+
+    def reset(self) -> None:
+        """Fresh banks; the replies still to come are dropped as they arrive."""
+        self._send(("reset",))
+        self._keep_from = self._next
+        self._done.clear()
+
+    def close(self) -> None:
+        self._finalizer()
+
+
+PIPE_BYTES = 1 << 20  # asked of each pipe (Linux lets a process have up to /proc/sys/fs/pipe-max-size, 1 MiB by default)
+
+
+def _widen(fd: int) -> int:
+    """Enlarge a pipe to PIPE_BYTES where the system allows; returns its capacity less a margin for the framing."""
+    capacity = 65536
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        capacity = fcntl.fcntl(fd, fcntl.F_GETPIPE_SZ)
+    except (ImportError, AttributeError, OSError):
+        pass
+    return capacity - 4096
+
+
+def _end_bank_process(requests: Any, replies: Any, process: Any) -> None:
+    try:
+        requests.send_bytes(pickle.dumps(None))
+    except OSError:
+        pass
+    requests.close()
+    replies.close()
+    process.join(5.0)
+    if process.is_alive():
+        process.terminate()
+        process.join(1.0)
+
+
+def _serve_banks(requests: Any, replies: Any, parent_ends: tuple[Any, ...], filter_name: str) -> None:
+    """The bank process: run each batch it is sent, reply with the outputs; end on None or when the parent goes."""
+    for end in parent_ends:
+        end.close()  # so that the parent's ends closing is seen here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    from margsuit.estimator import make_bank
+
+    banks: dict[str, Any] = {}
+    make = lambda: make_bank(filter_name, len(SEGMENTS))  # noqa: E731
+    while True:
+        try:
+            request = pickle.loads(requests.recv_bytes())
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        if request[0] == "reset":
+            banks.clear()
+            continue
+        try:
+            _, suits, lengths, index, gyr, acc, mag, dt, mag_valid = request
+            bounds = np.cumsum([0, *lengths]).tolist()
+            jobs = [
+                (suit, index[a:b], gyr[a:b], acc[a:b], mag[a:b], dt[a:b], mag_valid[a:b])
+                for suit, a, b in zip(suits, bounds, bounds[1:])
+            ]
+            reply: Any = ("ok", *_run_jobs(banks, make, jobs))
+        except Exception as error:  # noqa: BLE001 - reported to the parent, which raises it
+            reply = ("error", f"{type(error).__name__}: {error}")
+        try:
+            replies.send_bytes(pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+        except OSError:
+            return
+
+
 class _Rows:
     """One suit's samples of a batch as columns: arrays for the bank, lists for the messages."""
 
@@ -131,7 +367,6 @@ class _Open:
 
 @dataclass
 class _SuitState:
-    bank: Any
     calibration: Any
     fixed_calibration: bool
     last_t_ns: np.ndarray = field(default_factory=lambda: np.full(len(SEGMENTS), -1, dtype=np.int64))
@@ -155,12 +390,11 @@ class Reestimator:
         calibration: Any = None,
         recorded_calibration: dict[str, Any] | None = None,
         expected_segments: dict[str, set[str]] | None = None,
+        parallel: bool | None = False,
     ):
-        from margsuit.estimator import make_bank
         from margsuit.skeleton.body import BodyModel
         from margsuit.skeleton.calibration import Calibration
 
-        self._make_bank = make_bank
         self._calibration_type = Calibration
         self.filter_name = filter_name
         self.body = body if body is not None else BodyModel.from_height(1.75)
@@ -170,12 +404,34 @@ class Reestimator:
             suit: {INDEX[name] for name in names if name in INDEX} for suit, names in (expected_segments or {}).items()
         }
         self.suits: dict[str, _SuitState] = {}
-        self.bank_s = 0.0  # s spent inside bank.update (for the benchmark's time split)
+        parallel = can_run_in_parallel() if parallel is None else parallel
+        self._banks: Any = _BankProcess(filter_name) if parallel else _LocalBanks(filter_name)
         self.ticks = 0
 
+    @property
+    def parallel(self) -> bool:
+        """The filter banks run in a process of their own."""
+        return isinstance(self._banks, _BankProcess)
+
+    @property
+    def bank_s(self) -> float:
+        """s spent inside bank.update (in the bank process when parallel), for the benchmark's time split."""
+        return self._banks.bank_s
+
+    def close(self) -> None:
+        """End the bank process (if any); the Reestimator is not used after."""
+        self._banks.close()
+
+    def __enter__(self) -> Reestimator:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
     def reset(self) -> None:
-        """Forget all filter state (a seek or a loop starts afresh, identically)."""
+        """Forget all filter state (a seek or a loop starts afresh, identically); pending batches are dropped."""
         self.suits.clear()
+        self._banks.reset()
 
     def _suit(self, name: str) -> _SuitState:
         state = self.suits.get(name)
@@ -184,7 +440,7 @@ class Reestimator:
                 calibration, fixed = self.calibration, True
             else:
                 calibration, fixed = self._read_calibration(self.recorded_calibration), False
-            state = self.suits[name] = _SuitState(self._make_bank(self.filter_name, len(SEGMENTS)), calibration, fixed)
+            state = self.suits[name] = _SuitState(calibration, fixed)
             state.expected = set(self.expected_segments.get(name, ()))
         return state
 
@@ -226,40 +482,111 @@ class Reestimator:
         (payload: ImuSample JSON bytes, or a decoded ImuSample) and (tag, suit, CALIBRATION,
         CalibrationRecord) for calibration records. Returns the ticks they close, in the order
         they close, postures computed; a tick's ``tag`` is that of the event that closed it."""
-        by_suit: dict[str, list[int]] = {}
-        for position, event in enumerate(events):
-            by_suit.setdefault(event[1], []).append(position)
+        return self.collect(self.submit(events))
+
+    def submit(self, events: Sequence[Event]) -> Pending:
+        """``feed`` in two halves: the ticks of the batch are closed and their filter work handed
+        to the banks (in their own process when parallel, which runs it meanwhile); ``collect``
+        the Pending for the ticks, in submit order. A batch may be submitted before the ones
+        before it are collected."""
+        by_suit: dict[str, tuple[list[int], list[int], list[Any], list[tuple[int, Any]]]] = {}
+        for position, (_tag, suit, index, payload) in enumerate(events):
+            rows = by_suit.get(suit)
+            if rows is None:
+                rows = by_suit[suit] = ([], [], [], [])
+            if index == CALIBRATION:
+                rows[3].append((position, payload))
+            else:
+                rows[0].append(position)
+                rows[1].append(index)
+                rows[2].append(payload)
         closed: list[Tick] = []
-        for suit, positions in by_suit.items():
-            closed += self._feed_suit(suit, events, positions)
-        self._postures(closed)
-        if len(by_suit) > 1:
-            closed.sort(key=lambda tick: tick.tag)  # positions; stable within one event
-        for tick in closed:
-            tick.tag = events[tick.tag][0]
-        return closed
+        for suit, (positions, indices, payloads, calibrations) in by_suit.items():
+            closed += self._feed_suit(suit, positions, indices, payloads, calibrations)
+        return self._submit(closed, events, len(by_suit) > 1)
+
+    def submit_rows(
+        self,
+        tags: np.ndarray,
+        suit: np.ndarray,
+        names: Sequence[str],
+        index: np.ndarray,
+        payloads: Sequence[Any],
+        calibrations: Sequence[tuple[int, str, CalibrationRecord]] = (),
+    ) -> Pending:
+        """``submit`` for imu samples given as columns: tags (ints, in file order), suit (an index
+        into ``names``), segment index and payload (ImuSample JSON) of each; calibration records as
+        (tag, suit name, record). The ticks' tags are these tags."""
+        closed: list[Tick] = []
+        present = np.unique(suit).tolist() if len(names) > 1 else ([0] if len(tags) else [])
+        suits = [names[s] for s in present]
+        suits += sorted({name for _, name, _ in calibrations} - set(suits))
+        for name in suits:
+            if len(suits) == 1 and len(names) == 1:
+                rows = None
+            else:
+                rows = np.flatnonzero(suit == names.index(name)) if name in names else np.zeros(0, dtype=np.intp)
+            own = [(tag, record) for tag, suit_name, record in calibrations if suit_name == name]
+            if rows is None:
+                closed += self._feed_suit(name, tags.tolist(), index.tolist(), payloads, own)
+            else:
+                closed += self._feed_suit(name, tags[rows].tolist(), index[rows].tolist(), [payloads[row] for row in rows.tolist()], own)
+        return self._submit(closed, None, len(suits) > 1)
+
+    def collect(self, pending: Pending) -> list[Tick]:
+        """The ticks of a submitted batch, filter outputs and postures in (see ``feed``)."""
+        ticks = pending.ticks
+        q, rate, cov_trace = self._banks.results(pending.token)
+        row = 0
+        suits = self.suits
+        for tick in ticks:
+            index = tick.index
+            end = row + len(index)
+            tick.q, tick.rate, tick.cov_trace = q[row:end], rate[row:end], cov_trace[row:end]
+            row = end
+            state = suits[tick.suit]
+            state.q_E_S[index] = tick.q
+            state.present[index] = True
+            tick.q_E_S, tick.present = state.q_E_S.copy(), state.present.copy()
+        self._postures(ticks)
+        if pending.sort:
+            ticks.sort(key=lambda tick: tick.tag)  # positions; stable within one event
+        events = pending.events
+        if events is not None:
+            for tick in ticks:
+                tick.tag = events[tick.tag][0]
+        return ticks
+
+    def _submit(self, closed: list[Tick], events: Sequence[Event] | None, sort: bool) -> Pending:
+        self.ticks += len(closed)
+        token = self._banks.submit(closed)
+        return Pending(closed, events, sort, token)
 
     def finish_ticks(self) -> list[Tick]:
         """The open ticks of every suit, run (end of the recording); their tag is None."""
-        closed = [self._run_tick(suit, state, None, None) for suit, state in self.suits.items() if state.tick is not None]
-        self._postures(closed)
-        return closed
+        closed = [self._close_tick(suit, state, None, None) for suit, state in self.suits.items() if state.tick is not None]
+        return self.collect(self._submit(closed, None, False))
 
-    def _feed_suit(self, suit: str, events: Sequence[Event], positions: list[int]) -> list[Tick]:
+    def _feed_suit(
+        self, suit: str, positions: list[int], indices: list[int], payloads: list[Any], calibrations: list[tuple[int, Any]]
+    ) -> list[Tick]:
+        """One suit's imu samples of a batch (positions in file order) and its calibration records
+        (position, record) into ticks."""
         state = self._suit(suit)
-        imu = [position for position in positions if events[position][2] != CALIBRATION]
-        decoded = _decode_samples([events[position][3] for position in imu])
-        kept = [(position, sample) for position, sample in zip(imu, decoded) if sample is not None]
-        rows = _rows(state, [sample for _, sample in kept], [events[position][2] for position, _ in kept], [p for p, _ in kept])
+        decoded = _decode_samples(payloads)
+        if decoded and decoded[-1] is _SKIPPED:  # some did not decode (marked None)
+            decoded.pop()
+            kept = [row for row, sample in enumerate(decoded) if sample is not None]
+            decoded, indices, positions = [decoded[r] for r in kept], [indices[r] for r in kept], [positions[r] for r in kept]
+        rows = _rows(state, decoded, indices, positions)
         closed: list[Tick] = []
         # Calibration records split the rows into stretches; each comes into force between two.
         begin = 0
-        for position in positions:
-            if events[position][2] == CALIBRATION:
-                end = bisect.bisect_left(rows.positions, position, begin)
-                self._stretch(suit, state, rows, begin, end, closed)
-                self.calibration_record(suit, events[position][3])
-                begin = end
+        for position, record in calibrations:
+            end = bisect.bisect_left(rows.positions, position, begin)
+            self._stretch(suit, state, rows, begin, end, closed)
+            self.calibration_record(suit, record)
+            begin = end
         self._stretch(suit, state, rows, begin, len(rows.positions), closed)
         tick = state.tick
         if tick is not None and tick.start is not None:  # carried into the next batch
@@ -282,17 +609,17 @@ class Reestimator:
             distinct = set(run)
             if len(distinct) == len(run) and distinct <= expected and (tick is None or tick.t_ns != t):
                 if tick is not None:
-                    closed.append(self._run_tick(suit, state, rows.positions[run_start], rows))
+                    closed.append(self._close_tick(suit, state, rows.positions[run_start], rows))
                 state.tick = _Open(t, run, run_start, run_end)
                 if len(run) >= len(expected):
-                    closed.append(self._run_tick(suit, state, rows.positions[run_end - 1], rows))
+                    closed.append(self._close_tick(suit, state, rows.positions[run_end - 1], rows))
                 continue
             for row in range(run_start, run_end):
                 index = indices[row]
                 expected.add(index)
                 tick = state.tick
                 if tick is not None and (tick.t_ns != t or index in tick.indices):
-                    closed.append(self._run_tick(suit, state, rows.positions[row], rows))
+                    closed.append(self._close_tick(suit, state, rows.positions[row], rows))
                     tick = None
                 if tick is None:
                     tick = state.tick = _Open(t)
@@ -301,7 +628,7 @@ class Reestimator:
                 tick.indices.append(index)
                 tick.end = row + 1
                 if len(tick.indices) >= len(expected):
-                    closed.append(self._run_tick(suit, state, rows.positions[row], rows))
+                    closed.append(self._close_tick(suit, state, rows.positions[row], rows))
 
     @staticmethod
     def _tick_rows(tick: _Open, rows: _Rows | None) -> tuple[tuple[np.ndarray, ...], list[int]]:
@@ -309,28 +636,22 @@ class Reestimator:
         if tick.start is None:
             return tick.carry, tick.carry_seq
         here = slice(tick.start, tick.end)
-        columns = tuple(column[here] for column in rows.columns)
+        columns = [column[here] for column in rows.columns]
         seq = rows.seq[here]
         if tick.carry is None:
             return columns, seq
-        return tuple(np.concatenate(pair) for pair in zip(tick.carry, columns)), tick.carry_seq + seq
+        return [np.concatenate(pair) for pair in zip(tick.carry, columns)], tick.carry_seq + seq
 
-    def _run_tick(self, suit: str, state: _SuitState, tag: Any, rows: _Rows | None) -> Tick:
+    def _close_tick(self, suit: str, state: _SuitState, tag: Any, rows: _Rows | None) -> Tick:
+        """The open tick, closed: its samples become the bank's inputs (run on submit, or collect)."""
         open_tick, state.tick = state.tick, None
         (gyr, acc, mag, mag_valid, t_ns, index, dt, restarted), seq = self._tick_rows(open_tick, rows)
-        started = time.perf_counter()
-        q, rate, cov_trace = state.bank.update(index, gyr, acc, mag, dt, mag_valid)
-        self.bank_s += time.perf_counter() - started
-        self.ticks += 1
-        q = np.asarray(q, dtype=float)
-        state.q_E_S[index] = q
-        state.present[index] = True
         tick = Tick()
         tick.suit, tick.tag, tick.t_ns, tick.pose_seq = suit, tag, open_tick.t_ns, state.pose_seq
         tick.index, tick.sample_t_ns, tick.seq = index, t_ns, seq
-        tick.q, tick.rate, tick.cov_trace = q, np.asarray(rate, dtype=float), np.asarray(cov_trace, dtype=float)
         tick.restarted = restarted
-        tick.q_E_S, tick.present, tick.calibration = state.q_E_S.copy(), state.present.copy(), state.calibration
+        tick.inputs = (gyr, acc, mag, dt, mag_valid)
+        tick.calibration = state.calibration
         state.pose_seq += 1
         return tick
 
@@ -352,8 +673,12 @@ class Reestimator:
                 tick.q_E_B, tick.positions, tick.angles = q_row, positions_row, angles_row
 
 
+_SKIPPED = object()  # last of _decode_samples' list when some samples did not decode
+
+
 def _decode_samples(payloads: list[Any]) -> list[Any]:
-    """ImuSample JSON (or decoded samples) -> samples (None for one that does not decode); one decoder call for a batch."""
+    """ImuSample JSON (or decoded samples) -> samples; one decoder call for a batch. When some do
+    not decode: None for those, and _SKIPPED appended."""
     if not payloads or not isinstance(payloads[0], (bytes, bytearray, memoryview)):
         return payloads
     try:
@@ -366,13 +691,20 @@ def _decode_samples(payloads: list[Any]) -> list[Any]:
             except msgspec.DecodeError as error:
                 log.warning("skipped an imu sample that does not decode: %s", error)
                 samples.append(None)
+        samples.append(_SKIPPED)
         return samples
 
 
 def _rows(state: _SuitState, samples: list[Any], index: list[int], positions: list[int]) -> _Rows:
     """A suit's samples of a batch as _Rows; dt and restarted from the sample before of the same
     segment (in this batch, else ``state.last_t_ns``, which then moves on to this batch's last)."""
-    flat = np.array([s.gyr + s.acc + (s.mag if s.mag is not None else _NAN3) for s in samples], dtype=float).reshape(-1, 9)
+    if not samples:
+        empty = np.zeros((0, 3))
+        none = np.zeros(0, dtype=bool)
+        return _Rows((empty, empty, empty, none, np.zeros(0, np.int64), np.zeros(0, np.intp), np.zeros(0), none), [], [], [], [])
+    flat = np.fromiter(
+        itertools.chain.from_iterable(s.gyr + s.acc + (s.mag or _NAN3) for s in samples), dtype=float, count=9 * len(samples)
+    ).reshape(-1, 9)
     t_list = [s.t_ns for s in samples]
     t_ns = np.array(t_list, dtype=np.int64)
     segment = np.array(index, dtype=np.intp)
@@ -406,22 +738,34 @@ def _outputs(ticks: list[Tick]) -> list[Output]:
     return out
 
 
-def reestimate_batches(recording: Any, reestimator: Reestimator) -> Iterator[list[Tick]]:
-    """Offline: the ticks of every chunk of a scanned recording (imu and calibration channels), then the open ones."""
+def reestimate_batches(recording: Any, reestimator: Reestimator, piece: int = 0, ahead: int = 0) -> Iterator[list[Tick]]:
+    """Offline: the ticks of a scanned recording (imu and calibration channels) a piece of at most
+    ``piece`` messages of a chunk at a time (0: whole chunks), then the open ones. ``ahead``
+    pieces are submitted before the oldest is collected, so that a parallel Reestimator filters
+    them while this process does the postures (default: PIECE and AHEAD when parallel)."""
+    if reestimator.parallel:
+        piece, ahead = piece or PIECE, ahead or AHEAD
     routes: dict[int, tuple[str, int] | None] = {}
+    pending: collections.deque[Pending] = collections.deque()
     for batch in recording.batches():
-        events: list[Event] = []
-        for position, (channel_id, _log_time, _publish_time, data) in enumerate(batch):
-            route = routes.get(channel_id, False)
-            if route is False:
-                route = routes[channel_id] = _route(recording.contents.channels.get(channel_id))
-            if route is None:
-                continue
-            if route[1] == CALIBRATION:
-                data = messages.decode(CalibrationRecord, data)
-            events.append((position, route[0], route[1], data))
-        if events:
-            yield reestimator.feed(events)
+        for begin in range(0, len(batch), piece or len(batch)):
+            events: list[Event] = []
+            for position in range(begin, min(len(batch), begin + (piece or len(batch)))):
+                channel_id, _log_time, _publish_time, data = batch[position]
+                route = routes.get(channel_id, False)
+                if route is False:
+                    route = routes[channel_id] = _route(recording.contents.channels.get(channel_id))
+                if route is None:
+                    continue
+                if route[1] == CALIBRATION:
+                    data = messages.decode(CalibrationRecord, data)
+                events.append((position, route[0], route[1], data))
+            if events:
+                pending.append(reestimator.submit(events))
+            while len(pending) > ahead:
+                yield reestimator.collect(pending.popleft())
+    while pending:
+        yield reestimator.collect(pending.popleft())
     yield reestimator.finish_ticks()
 
 
@@ -437,8 +781,9 @@ def _route(channel: Any) -> tuple[str, int] | None:
     return None
 
 
-def reestimator_for(recording: Any, filter_name: str | None = None, calibration: Any = None) -> Reestimator:
-    """A Reestimator set up from a scanned recording (body, filter and calibration metadata)."""
+def reestimator_for(recording: Any, filter_name: str | None = None, calibration: Any = None, parallel: bool | None = None) -> Reestimator:
+    """A Reestimator set up from a scanned recording (body, filter and calibration metadata);
+    ``parallel`` None: the banks in a process of their own when ``can_run_in_parallel``."""
     from margsuit.server.mcap_io import metadata_values
 
     metadata = {name: metadata_values(values) for name, values in recording.contents.metadata.items()}
@@ -451,7 +796,7 @@ def reestimator_for(recording: Any, filter_name: str | None = None, calibration:
         if len(parts) == 4 and parts[0] == "margsuit" and parts[2] == "imu":
             expected.setdefault(parts[1], set()).add(parts[3])
     recorded = metadata.get("calibration") or None
-    return Reestimator(str(name), body, calibration, recorded, expected)
+    return Reestimator(str(name), body, calibration, recorded, expected, parallel)
 
 
 def body_of(values: dict[str, Any] | None) -> Any:
