@@ -32,11 +32,12 @@ import time
 from typing import Any
 
 import msgspec
+import numpy as np
 
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import JSON_ENCODING, McapFile, is_control_key, open_recording
-from margsuit.server.reestimate import CALIBRATION
+from margsuit.server.mcap_io import JSON_ENCODING, McapFile, MessageBlock, is_control_key, open_recording
+from margsuit.server.reestimate import AHEAD, CALIBRATION, PIECE
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 
 log = logging.getLogger(__name__)
@@ -61,10 +62,10 @@ def _stream(topic: str) -> str | None:
 class _Route:
     """One key the replay publishes on: its publisher, and whether any subscriber matches it now."""
 
-    __slots__ = ("key", "stream", "suit", "index", "publisher", "listener", "heard")
+    __slots__ = ("key", "stream", "suit", "index", "id", "publisher", "listener", "heard")
 
-    def __init__(self, session: Any, key: str, stream: str | None = None, suit: str = "", index: int | None = None):
-        self.key, self.stream, self.suit, self.index = key, stream, suit, index
+    def __init__(self, session: Any, key: str, stream: str | None = None, suit: str = "", index: int | None = None, id: int = 0):
+        self.key, self.stream, self.suit, self.index, self.id = key, stream, suit, index, id
         self.heard = False
         self.publisher = bus.publisher(session, key)
         # Zenoh calls this on every change (and soon after, when a subscriber already matches);
@@ -95,6 +96,43 @@ class _Routes(dict):
         return route
 
 
+NOT_REESTIMATED = -2  # route kind of a message the re-estimation does not read
+
+
+class _Items:
+    """The replayed messages of a chunk (or a piece of one) in file order, as arrays: log time,
+    route id, and where each one's data lies in the chunk."""
+
+    __slots__ = ("data", "log_time", "log_times", "route", "start", "end")
+
+    def __init__(self, data: bytes, log_time: np.ndarray, route: np.ndarray, start: np.ndarray, end: np.ndarray):
+        self.data, self.log_time, self.route, self.start, self.end = data, log_time, route, start, end
+        self.log_times: list[int] = log_time.tolist()
+
+    def __len__(self) -> int:
+        return len(self.log_times)
+
+    def piece(self, begin: int, end: int) -> _Items:
+        return _Items(self.data, self.log_time[begin:end], self.route[begin:end], self.start[begin:end], self.end[begin:end])
+
+
+def _file_ticks(due: collections.deque, ticks: list) -> None:
+    """Ticks into ``due``, (tag, ticks of that tag) in tag order (they come in tag order)."""
+    for tick in ticks:
+        if due and due[-1][0] == tick.tag:
+            due[-1][1].append(tick)
+        elif not due or due[-1][0] < tick.tag:
+            due.append((tick.tag, [tick]))
+        else:  # out of order: not expected, kept correct anyway
+            entries = sorted([*due, (tick.tag, [tick])], key=lambda entry: entry[0])
+            due.clear()
+            for tag, group in entries:
+                if due and due[-1][0] == tag:
+                    due[-1][1].extend(group)
+                else:
+                    due.append((tag, group))
+
+
 class Replayer:
     """One replay of one file; ``run(stop)`` until the end (or ``stop``)."""
 
@@ -109,6 +147,7 @@ class Replayer:
         hold_at_end: bool = False,
         filter_name: str | None = None,
         calibration: Any = None,
+        parallel: bool | None = None,
     ):
         if speed < 0:
             raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
@@ -131,13 +170,23 @@ class Replayer:
         if reestimate:
             from margsuit.server.reestimate import reestimator_for
 
-            self.reestimator = reestimator_for(self.recording, filter_name, calibration)
+            try:
+                self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel)
+            except BaseException:
+                self.recording.close()
+                raise
         self.published = 0  # messages sent out (to the bus, or dropped because no subscriber matched)
         self.unheard = 0  # of those, the ones no subscriber matched
         self.position_ns = 0  # log time of the last message sent, relative to start_time
         self._routes = _Routes(self._route, contents.channels)  # channel id -> route (None: not replayed)
         self._by_key: dict[str, _Route] = {}
+        self._route_list: list[_Route] = []  # by route id
+        self._channel_routes = np.zeros(0, dtype=np.int64)  # channel id -> route id, -1: not replayed
+        self._route_kinds = np.zeros(0, dtype=np.int64)  # route id -> segment index, CALIBRATION or NOT_REESTIMATED
+        self._route_suits = np.zeros(0, dtype=np.int64)  # route id -> index into _suit_names (re-estimated routes)
+        self._suit_names: list[str] = []
         self._outputs: dict[str, tuple[list[_Route | None], _Route]] = {}  # suit -> orientation routes by segment, pose
+        self._output_ids: dict[str, np.ndarray] = {}  # suit -> the route ids of _outputs
         self._commands: collections.deque[messages.Command] = collections.deque()
         self._wake = threading.Event()
         self._state_seq = 0
@@ -171,17 +220,21 @@ class Replayer:
         for route in self._by_key.values():
             route.close()
         self._by_key.clear()
+        self._route_list.clear()
         self._routes.clear()
         self._outputs.clear()
         if self._state_publisher is not None:
             self._publish_state()
             self._state_publisher.undeclare()
+        if self.reestimator is not None:
+            self.reestimator.close()
         self.recording.close()
 
     def _key_route(self, key: str, stream: str | None = None, suit: str = "", index: int | None = None) -> _Route:
         route = self._by_key.get(key)
         if route is None:
-            route = self._by_key[key] = _Route(self.session, key, stream, suit, index)
+            route = self._by_key[key] = _Route(self.session, key, stream, suit, index, len(self._route_list))
+            self._route_list.append(route)
         return route
 
     def _route(self, channel_id: int) -> _Route | None:
@@ -212,6 +265,7 @@ class Replayer:
             expected = self.reestimator.expected_segments.get(suit, set()) if self.reestimator is not None else set()
             orientation = [self._key_route(bus.orientation_key(suit, segment)) if i in expected else None for i, segment in enumerate(SEGMENTS)]
             routes = self._outputs[suit] = orientation, self._key_route(bus.pose_key(suit))
+            self._output_ids[suit] = np.array([route.id for route in (*orientation, routes[1]) if route is not None], dtype=np.int64)
         return routes
 
     def _on_command(self, sample: Any) -> None:
@@ -265,17 +319,35 @@ class Replayer:
         index = bisect.bisect_right(self._chunk_times, target_ns) - 2
         return chunks[max(index, 0)].offset
 
-    def _items(self, batch: list[tuple[int, int, int, bytes]], skip_before: int, routed: bool) -> list[tuple[int, _Route, bytes]]:
-        """(log_time, route, data) of the batch's messages that are replayed, from ``skip_before`` on.
-        ``routed``: the batch holds only channels with a route (the reader dropped the others)."""
-        routes = self._routes
-        if routed and skip_before <= self.start_time:
-            return [(log_time, routes[channel_id], data) for channel_id, log_time, _publish_time, data in batch]
-        return [
-            (log_time, route, data)
-            for channel_id, log_time, _publish_time, data in batch
-            if (route := routes[channel_id]) is not None and log_time >= skip_before
-        ]
+    def _tables(self) -> None:
+        """The channel -> route id and route id -> kind lookups for the channels known now."""
+        channels = self.recording.contents.channels
+        table = np.full(max(channels, default=-1) + 1, -1, dtype=np.int64)
+        for channel_id in channels:
+            route = self._routes[channel_id]
+            if route is not None:
+                table[channel_id] = route.id
+        self._channel_routes = table
+        self._route_kinds = np.array(
+            [NOT_REESTIMATED if route.index is None else route.index for route in self._route_list], dtype=np.int64
+        ).reshape(-1)
+        self._suit_names = sorted({route.suit for route in self._route_list if route.index is not None})
+        self._route_suits = np.array(
+            [self._suit_names.index(route.suit) if route.index is not None else -1 for route in self._route_list], dtype=np.int64
+        ).reshape(-1)
+
+    def _items(self, block: MessageBlock, skip_before: int) -> _Items:
+        """The block's messages that are replayed, from log time ``skip_before`` on."""
+        table = self._channel_routes
+        channel = block.channel
+        known = channel < len(table)
+        route = table[np.where(known, channel, 0)]
+        keep = known & (route >= 0)
+        if skip_before > self.start_time:
+            keep &= block.log_time >= skip_before
+        if keep.all():
+            return _Items(block.data, block.log_time, route, block.start, block.end)
+        return _Items(block.data, block.log_time[keep], route[keep], block.start[keep], block.end[keep])
 
     def run(self, stop: threading.Event) -> None:
         """Replay until the end of the file (or forever with loop / hold_at_end) or ``stop``."""
@@ -285,24 +357,27 @@ class Replayer:
             if seek_to is not None:
                 target = self.start_time + seek_to
                 offset = self._offset_for(target) if seek_to > 0 else None
+                self._tables()
                 replayed = {channel_id for channel_id, route in self._routes.items() if route is not None}
-                routed = self._all_routed()
-                batches = self.recording.batches(offset, channels=replayed if routed else None)
+                batches = self.recording.blocks(offset, channels=replayed if self._all_routed() else None)
                 skip_before, seek_to = target, None
                 if self.reestimator is not None:
                     self.reestimator.reset()
                 anchor_wall, anchor_log = time.monotonic_ns(), target
             restart = False
-            for batch in batches:
-                items = self._items(batch, skip_before, routed)
+            for items, pending in self._pieces(batches, skip_before):
                 count = len(items)
-                ticks_at: dict[int, list] = {}
+                log_times = items.log_times
+                ticks_at: collections.deque = collections.deque()  # (tag, ticks): ticks that go out after item tag
                 computed = 0 if self.reestimator is not None else count  # items whose re-estimation is done
+                if pending is not None:  # re-estimated meanwhile (submitted ahead)
+                    _file_ticks(ticks_at, self.reestimator.collect(pending))
+                    computed = count
                 k = 0
                 while k < count:
                     # Look at commands, the stop and the state between sends.
                     if self._commands:
-                        anchor_wall, anchor_log, seek_to = self._obey(anchor_wall, anchor_log, items[k][0])
+                        anchor_wall, anchor_log, seek_to = self._obey(anchor_wall, anchor_log, log_times[k])
                         if seek_to is not None:
                             restart = True
                             break
@@ -321,12 +396,12 @@ class Replayer:
                         limit = math.inf
                         last = min(count, k + BURST)
                     else:
-                        due = anchor_wall + (items[k][0] - anchor_log) / speed
+                        due = anchor_wall + (log_times[k] - anchor_log) / speed
                         if due > now:
                             if (
                                 computed < count
                                 and due - now > self._window_ns
-                                and anchor_wall + (items[computed][0] - anchor_log) / speed - now < LOOKAHEAD_NS
+                                and anchor_wall + (log_times[computed] - anchor_log) / speed - now < LOOKAHEAD_NS
                             ):
                                 # Re-estimate the next stretch while waiting for this one, when there is time.
                                 computed = self._reestimate(items, computed, ticks_at, speed)
@@ -352,36 +427,81 @@ class Replayer:
             seek_to = self._hold(stop)
         self._publish_state()
 
+    def _pieces(self, batches: Any, skip_before: int) -> Any:
+        """(items, Pending or None) of the chunks, in order. With the banks in a process of their
+        own, a chunk goes in pieces of PIECE items, and at speed 0 each piece is submitted for
+        re-estimation AHEAD pieces before it is sent: the banks filter those while this process
+        sends this one. Only pieces whose predecessors are all re-estimated are submitted (the
+        generator resumes when the piece before is done), so the bank calls keep the file order."""
+        reestimator = self.reestimator
+        parallel = reestimator is not None and reestimator.parallel
+        queue: collections.deque[list] = collections.deque()  # [items, Pending or None]
+        for block in batches:
+            items = self._items(block, skip_before)
+            if not len(items):
+                continue
+            if not parallel:
+                yield items, None
+                continue
+            for begin in range(0, len(items), PIECE):
+                queue.append([items.piece(begin, begin + PIECE), None])
+                self._submit_ahead(queue)
+                while len(queue) > AHEAD:
+                    yield tuple(queue.popleft())
+        while queue:
+            self._submit_ahead(queue)
+            yield tuple(queue.popleft())
+
+    def _submit_ahead(self, queue: collections.deque[list]) -> None:
+        if self.speed != 0:
+            return
+        for entry in queue:
+            if entry[1] is None:
+                entry[1] = self._submit(entry[0], 0, len(entry[0]))
+
     def _wait(self, remaining_s: float) -> None:
         """Sleep until ``remaining_s`` from now, or a command. Not spun: a timed wait wakes 0.1-0.3 ms
         late here, and spinning the last 0.5 ms (0.1 ms late) takes a core from Zenoh's threads under load."""
         if self._wake.wait(min(remaining_s, COMMAND_POLL_S)):
             self._wake.clear()
 
-    def _send(self, items: list, k: int, last: int, limit: float, ticks_at: dict[int, list]) -> int:
-        """Send items k.. up to ``last`` (excluded) whose log time is at most ``limit``; returns the next k."""
-        start, unheard = k, 0
-        while k < last:
-            log_time, route, data = items[k]
-            if log_time > limit and k > start:
-                break
-            if route.heard:
+    def _send(self, items: _Items, k: int, last: int, limit: float, ticks_at: collections.deque) -> int:
+        """Send items k.. up to ``last`` (excluded) whose log time is at most ``limit`` (the first
+        always), and the ticks filed under them; returns the next k. Only the messages of keys a
+        subscriber matches (as of now) are looked at one by one."""
+        if limit != math.inf and last - k > 1:
+            over = np.flatnonzero(items.log_time[k + 1 : last] > limit)
+            if over.size:
+                last = k + 1 + int(over[0])
+        routes = self._route_list
+        heard = np.fromiter((route.heard for route in routes), dtype=bool, count=len(routes))
+        ids = items.route[k:last]
+        rows = np.flatnonzero(heard[ids])
+        sent = 0
+        if rows.size:
+            data = items.data
+            rows += k
+            row_list = rows.tolist()
+            starts, ends, route_ids = items.start[rows].tolist(), items.end[rows].tolist(), items.route[rows].tolist()
+            for row, start, end, route_id in zip(row_list, starts, ends, route_ids):
+                while ticks_at and ticks_at[0][0] < row:
+                    self._publish_ticks(ticks_at.popleft()[1], heard)
+                route = routes[route_id]
+                payload = data[start:end]
                 if route.stream == "pose":
                     # source_ns is the wall time the newest sample went out: now, in a replay.
-                    pose = messages.decode(messages.Pose, data)
-                    data = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
-                route.publisher.put(data)
-            else:
-                unheard += 1
-            if ticks_at and k in ticks_at:
-                self._publish_ticks(ticks_at.pop(k))
-            k += 1
-        self.published += k - start
-        self.unheard += unheard
-        self.position_ns = items[k - 1][0] - self.start_time
-        return k
+                    pose = messages.decode(messages.Pose, payload)
+                    payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                route.publisher.put(payload)
+                sent += 1
+        while ticks_at and ticks_at[0][0] < last:
+            self._publish_ticks(ticks_at.popleft()[1], heard)
+        self.published += last - k
+        self.unheard += last - k - sent
+        self.position_ns = items.log_times[last - 1] - self.start_time
+        return last
 
-    def _reestimate(self, items: list, begin: int, ticks_at: dict[int, list], speed: float) -> int:
+    def _reestimate(self, items: _Items, begin: int, ticks_at: collections.deque, speed: float) -> int:
         """Feed items from ``begin`` through the re-estimator (the whole batch at speed 0, else
         WINDOW_S of wall time); file the ticks under the item after which they go out."""
         started = time.monotonic_ns()
@@ -389,38 +509,60 @@ class Replayer:
         if speed == 0:
             end = count
         else:
-            horizon = items[begin][0] + WINDOW_S * 1e9 * speed
+            log_times = items.log_times
+            horizon = log_times[begin] + WINDOW_S * 1e9 * speed
             end = begin + 1
-            while end < count and items[end][0] < horizon:
+            while end < count and log_times[end] < horizon:
                 end += 1
-        events = []
-        for position in range(begin, end):
-            _log_time, route, data = items[position]
-            index = route.index
-            if index is None:
-                continue
-            if index == CALIBRATION:
-                try:
-                    data = messages.decode(messages.CalibrationRecord, data)
-                except msgspec.DecodeError:
-                    log.warning("ignored a calibration record on %s that does not decode", route.key)
-                    continue
-            events.append((position, route.suit, index, data))
-        if events:
-            for tick in self.reestimator.feed(events):
-                ticks_at.setdefault(tick.tag, []).append(tick)
+        pending = self._submit(items, begin, end)
+        if pending is not None:
+            _file_ticks(ticks_at, self.reestimator.collect(pending))
         if speed != 0:
             self._window_ns = time.monotonic_ns() - started  # what the next stretch will probably cost
         return end
 
-    def _publish_ticks(self, ticks: list) -> None:
-        """The orientations and pose of re-estimated ticks, on the keys someone listens to."""
+    def _submit(self, items: _Items, begin: int, end: int) -> Any:
+        """Items begin:end (their imu samples and calibration records) submitted for re-estimation,
+        tagged with their positions; None when there are none."""
+        route = items.route[begin:end]
+        kinds = self._route_kinds[route]
+        imu = np.flatnonzero(kinds >= 0)
+        calibrations = []
+        for row in np.flatnonzero(kinds == CALIBRATION).tolist():
+            known = self._route_list[int(route[row])]
+            try:
+                record = messages.decode(messages.CalibrationRecord, items.data[int(items.start[begin + row]) : int(items.end[begin + row])])
+            except msgspec.DecodeError:
+                log.warning("ignored a calibration record on %s that does not decode", known.key)
+                continue
+            calibrations.append((begin + row, known.suit, record))
+        if not imu.size and not calibrations:
+            return None
+        data, rows = items.data, imu + begin
+        payloads = [data[a:b] for a, b in zip(items.start[rows].tolist(), items.end[rows].tolist())]
+        return self.reestimator.submit_rows(rows, self._route_suits[route[imu]], self._suit_names, kinds[imu], payloads, calibrations)
+
+    def _publish_ticks(self, ticks: list, heard: np.ndarray | None = None) -> None:
+        """The orientations and pose of re-estimated ticks, on the keys someone listens to
+        (``heard``: which routes a subscriber matched when the send began)."""
         for tick in ticks:
             orientation_routes, pose_route = self._output_routes(tick.suit)
+            ids = self._output_ids.get(tick.suit)
+            if ids is None or ids.size and ids.max() >= len(heard if heard is not None else ()):
+                heard = None  # routes made since: ask each
+            if not (
+                heard[ids].any()
+                if heard is not None
+                else pose_route.heard or any(route.heard for route in orientation_routes if route is not None)
+            ):
+                self.unheard += len(tick.index) + 1  # nobody listens to this suit's outputs now
+                self.published += len(tick.index) + 1
+                continue
             for row, index in enumerate(tick.index.tolist()):
                 route = orientation_routes[index]
                 if route is None:
                     route = orientation_routes[index] = self._key_route(bus.orientation_key(tick.suit, SEGMENTS[index]))
+                    self._output_ids[tick.suit] = np.append(self._output_ids[tick.suit], route.id)
                 if route.heard:
                     route.publisher.put(messages.encode(tick.orientation(row)))
                 else:
