@@ -485,6 +485,42 @@ def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_the
     assert ours == standard
 
 
+def test_blocks_hold_the_batches_messages_by_the_index_or_by_walking_the_chunk(tmp_path):
+    path = str(tmp_path / "blocks.mcap")
+    record(path, [(key, m) for key, m in simulated_messages(120) if "/imu/" in key or "/pose" in key])
+
+    def flat(blocks) -> list:
+        return [(int(c), int(log), int(publish), block.data[a:b])
+                for block in blocks for c, log, publish, a, b in zip(block.channel, block.log_time, block.publish_time, block.start, block.end)]
+
+    with open_recording(path) as recording:
+        batches = [m for batch in recording.batches() for m in batch]
+        assert flat(recording.blocks()) == batches and len(batches) == recording.contents.message_count
+        pose = next(c for c, channel in recording.contents.channels.items() if channel.topic.endswith("/pose"))
+        assert flat(recording.blocks(channels={pose})) == [m for m in batches if m[0] == pose]
+        middle = recording.contents.chunks[len(recording.contents.chunks) // 2]
+        assert flat(recording.blocks(middle.offset)) == [m for batch in recording.batches(middle.offset) for m in batch]
+        assert [block.payloads() for block in recording.blocks()] == [[m[3] for m in batch] for batch in recording.batches()]
+        first = recording.contents.chunks[0].offset
+    data = bytearray(open(path, "rb").read())
+    # A chunk whose message indexes are cut off (the file ends right after it) is walked.
+    length = int.from_bytes(data[first + 1 : first + 9], "little")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[: first + 9 + length]))
+    with open_recording(cut) as recording:
+        walked = flat(recording.blocks())
+        assert walked == [m for batch in recording.batches() for m in batch] == batches[: len(walked)] and walked
+    # An index entry that points elsewhere than at a message: the chunk is walked too.
+    index = first + 9 + length
+    assert data[index] == 0x07  # the chunk's first MessageIndex record
+    entry = index + 9 + 6 + 8  # past its head, channel id, array length and the first entry's log time
+    data[entry : entry + 8] = (int.from_bytes(data[entry : entry + 8], "little") + 3).to_bytes(8, "little")
+    damaged = tmp_path / "damaged_index.mcap"
+    damaged.write_bytes(bytes(data))
+    with open_recording(damaged) as recording:
+        assert flat(recording.blocks()) == batches
+
+
 def test_a_complete_file_opens_from_its_summary_as_from_its_records(recorded, tmp_path):
     path, _, _ = recorded
 

@@ -13,7 +13,7 @@ from margsuit.estimator import quaternion
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
 from margsuit.server.mcap_io import open_recording
-from margsuit.server.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
+from margsuit.server.reestimate import CALIBRATION, Reestimator, can_run_in_parallel, reestimate_batches, reestimator_for
 from margsuit.server.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
@@ -258,10 +258,12 @@ def test_pause_play_seek_speed_and_loop_commands(paced_recording, sessions):
             commands.undeclare()
 
 
-def reestimated(server, client, path: str, speed: float = 0.0) -> tuple[list, list, list]:
+def reestimated(server, client, path: str, speed: float = 0.0, parallel: bool | None = None) -> tuple[list, list, list]:
     collector = Collector(client)
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
-    run_replay(server, path, speed=speed, reestimate=True)
+    with Replayer(server, path, speed, reestimate=True, parallel=parallel) as replayer:
+        assert replayer.reestimator.parallel == (parallel if parallel is not None else can_run_in_parallel())
+        replayer.run(threading.Event())
     with open_recording(path) as recording:
         imu_count = sum(1 for m in recording.messages() if "/imu/" in m.topic)
     wait_until(lambda: len(collector.of("orientation")) >= imu_count and len(collector.of("pose")) >= imu_count // 15)
@@ -371,6 +373,72 @@ def test_reestimation_in_batches_equals_one_sample_at_a_time():
                 got += [(tick.tag, tick.suit, segment, o) for segment, o in tick.orientations()]
                 got.append((tick.tag, tick.suit, None, tick.pose()))
         assert got == reference
+
+
+def test_reestimation_with_the_banks_in_a_process_of_their_own_equals_one_process(paced_recording, sessions):
+    path, _ = paced_recording
+    server, client = sessions
+    alone = reestimated(server, client, path, parallel=False)
+    assert reestimated(server, client, path, parallel=True) == alone
+    assert len(alone[1]) == 150
+    # Offline too, in pieces of any size (ticks carried from one piece into the next), several submitted ahead.
+    with open_recording(path) as recording:
+        with reestimator_for(recording, parallel=False) as one:
+            reference = [(tick.tag, tick.pose(), tick.orientations()) for batch in reestimate_batches(recording, one) for tick in batch]
+        for piece, ahead in ((7, 1), (100, 5), (0, 0)):
+            with reestimator_for(recording, parallel=True) as parallel:
+                assert parallel.parallel
+                got = [(tick.tag, tick.pose(), tick.orientations()) for batch in reestimate_batches(recording, parallel, piece, ahead) for tick in batch]
+            assert [(pose, orientations) for _, pose, orientations in got] == [(pose, orientations) for _, pose, orientations in reference]
+    assert [pose for _, pose, _ in reference] == alone[1]
+
+
+def test_parallel_reestimation_after_seeks_and_loops_is_that_of_a_fresh_run(paced_recording, sessions):
+    """Pieces submitted ahead and dropped by a seek or a loop leave no trace in what follows."""
+    path, _ = paced_recording
+    server, client = sessions
+    reference = reestimated(server, client, path, parallel=False)[1]
+    collector = Collector(client, "margsuit/suit0/pose")
+    commands = bus.publisher(client, bus.control_key("command"))
+    stop = threading.Event()
+    with Replayer(server, path, speed=0.0, loop=True, reestimate=True, parallel=True) as replayer:
+        thread = threading.Thread(target=replayer.run, args=(stop,))
+        thread.start()
+        try:
+            wait_matched(commands)
+            for seek in (0.0, 0.7, 0.0):
+                count = len(collector.items)
+                wait_until(lambda: len(collector.items) >= count + 40)  # noqa: B023
+                send_command(commands, "seek", position_s=seek)
+            count = len(collector.items)
+            wait_until(lambda: len(collector.items) >= count + 2 * len(reference))
+        finally:
+            stop.set()
+            thread.join()
+            commands.undeclare()
+    collector.subscriber.undeclare()
+    poses = [msgspec.structs.replace(messages.decode(messages.Pose, data), source_ns=0) for _, data, _ in collector.items]
+    # After a seek into the file the filters start afresh there: poses count from 0 again, and the
+    # ones of a fresh start at 0 s are the reference's.
+    runs: list[list] = []
+    for pose in poses:
+        if pose.seq == 0 or not runs:
+            runs.append([])
+        runs[-1].append(pose)
+    whole = [run for run in runs if len(run) == len(reference)]
+    assert len(whole) >= 2 and all(run == reference for run in whole)
+    assert all(run == reference[: len(run)] for run in runs[1:] if run[0].t_ns == reference[0].t_ns)
+    assert any(run[0].t_ns >= reference[0].t_ns + 600_000_000 for run in runs)  # the seek to 0.7 s
+
+
+def test_a_bank_process_that_ends_is_a_clear_error():
+    events = two_suit_events(np.random.default_rng(5))
+    with Reestimator(expected_segments={"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}}, parallel=True) as reestimator:
+        assert reestimator.feed(events[:300])
+        reestimator._banks._process.kill()
+        reestimator._banks._process.join()
+        with pytest.raises(RuntimeError, match="filter bank process ended"):
+            reestimator.feed(events[300:])
 
 
 def test_reestimation_on_a_schedule_equals_as_fast_as_possible(paced_recording, sessions):
