@@ -9,8 +9,11 @@ process; reports messages sent, received, written, lost, the file size and the w
 largest backlog. ``reestimate``: records one simulated suit (imu + truth) for --seconds,
 then re-estimates it headless: offline (file -> filters + skeleton), a full ``--reestimate``
 replay at speed 0 onto the bus with no subscriber, and the same with a subscriber process
-receiving every message. Each reports the multiple of real time and the time per tick split
-into the filter bank's call and the rest; a bare bank.update is the baseline.
+receiving every message; each in one process and with the filter banks in a process of their
+own (``parallel``, the default on 2 cores or more), run alternately. Each reports the multiple of
+real time (best and median), the time per tick, the part of it inside the banks and this
+thread's CPU per tick, and the parallel / one-process ratio of the same run; a bare
+bank.update is the baseline.
 """
 
 from __future__ import annotations
@@ -129,21 +132,29 @@ def _counter(endpoint: str, ready, stop, count) -> None:
         subscriber.undeclare()
 
 
-def _split(label: str, recorded_s: float, ticks: int, total_s: float, bank_s: float, cpu_s: float) -> None:
-    rest_s = total_s - bank_s
+def _split(label: str, recorded_s: float, ticks: int, runs: list[tuple[float, float, float, float]]) -> float:
+    """One line per mode: best and median of the runs (wall s, this thread's CPU s, s inside the
+    banks, the bank process's CPU s); CPU per tick of each stage from the least of the runs."""
+    runs = sorted(runs)
+    total_s, median_s = runs[0][0], runs[len(runs) // 2][0]
+    cpu_s, bank_s, process_s = (min(run[column] for run in runs) for column in (1, 2, 3))
+    per = lambda seconds: f"{seconds / ticks * 1e3:.3f} ms"  # noqa: E731
+    stages = f"this thread's CPU {per(cpu_s)}"
+    if process_s:
+        stages += f", the bank process's CPU {per(process_s)} (two free cores: <= {recorded_s / max(cpu_s, process_s):.0f} x)"
     print(
         f"{label}: {recorded_s:g} s of one suit in {total_s:.3f} s = {recorded_s / total_s:.1f} x real time "
-        f"(thread CPU {cpu_s:.3f} s = {recorded_s / cpu_s:.1f} x); "
-        f"per tick {total_s / ticks * 1e3:.3f} ms = bank {bank_s / ticks * 1e3:.3f} ms ({bank_s / total_s:.0%}) "
-        f"+ the rest {rest_s / ticks * 1e3:.3f} ms ({rest_s / total_s:.0%})"
+        f"(median of {len(runs)} {recorded_s / median_s:.1f} x); per tick {per(total_s)}: bank calls {per(bank_s)}; {stages}"
     )
+    return total_s
 
 
 def bench_reestimate(seconds: float, repeats: int) -> None:
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
     from test_recording import record, simulated_messages
 
-    from margsuit.server.reestimate import reestimate_batches, reestimator_for
+    from margsuit.estimator import make_bank
+    from margsuit.server.reestimate import can_run_in_parallel, reestimate_batches, reestimator_for
     from margsuit.server.replay import Replayer
 
     rate_hz = 100.0
@@ -153,32 +164,52 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     record(path, items, paced=False)
     recorded_s = ticks / rate_hz  # sensor time; the unpaced recording's own log times span less
     print(f"one suit, 15 sensors at {rate_hz:g} Hz, {recorded_s:g} s: {ticks} ticks, {len(items)} messages (imu + truth)")
-    print(f"best of {repeats} runs each; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all")
+    print(
+        f"{repeats} runs of each, one process and with the filter banks in a process of their own (parallel; "
+        f"this machine can: {can_run_in_parallel()}), alternating; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all"
+    )
+    modes = (("one process", False), ("parallel", True))
 
-    def offline() -> tuple[float, float, float]:
+    def offline(parallel: bool) -> tuple[float, float, float, float]:
         started, cpu = time.perf_counter(), time.thread_time()
-        with open_recording(path) as recording:
-            estimator = reestimator_for(recording)
+        with open_recording(path) as recording, reestimator_for(recording, parallel=parallel) as estimator:
             for _ in reestimate_batches(recording, estimator):
                 pass
-        return time.perf_counter() - started, estimator.bank_s, time.thread_time() - cpu
+        return time.perf_counter() - started, time.thread_time() - cpu, estimator.bank_s, estimator.bank_process_cpu_s
 
-    def replay(session) -> tuple[float, float, float, int, int]:
-        """Opening the file, declaring the publishers and the replay itself, as the command does them."""
+    def replay(session, parallel: bool) -> tuple[tuple[float, float, float, float], int, int]:
+        """Opening the file, declaring the publishers (and starting the bank process) and the replay itself, as the command does them."""
         started, cpu = time.perf_counter(), time.thread_time()
-        replayer = Replayer(session, path, speed=0.0, reestimate=True)
+        replayer = Replayer(session, path, speed=0.0, reestimate=True, parallel=parallel)
         with replayer:
             replayer.run(threading.Event())
         took = time.perf_counter() - started
-        return took, replayer.reestimator.bank_s, time.thread_time() - cpu, replayer.published, replayer.unheard
+        split = (took, time.thread_time() - cpu, replayer.reestimator.bank_s, replayer.reestimator.bank_process_cpu_s)
+        return split, replayer.published, replayer.unheard
 
-    best = min(offline() for _ in range(repeats))
-    _split("offline (file -> filters + skeleton, no bus)", recorded_s, ticks, *best)
+    def both(label: str, run) -> None:
+        runs: dict[bool, list] = {False: [], True: []}
+        for _ in range(repeats):
+            for _, parallel in modes:
+                runs[parallel].append(run(parallel))
+        best = {parallel: _split(f"{label}, {name}", recorded_s, ticks, runs[parallel]) for name, parallel in modes}
+        print(f"  parallel / one process in this run: {best[False] / best[True]:.2f} x as fast")
+
+    both("offline (file -> filters + skeleton, no bus)", offline)
     endpoint = bus.free_tcp_endpoint()
+    counts: list[tuple[int, int]] = []
+
+    def replayed(session):
+        def run(parallel: bool) -> tuple[float, float, float, float]:
+            split, published, unheard = replay(session, parallel)
+            counts.append((published, unheard))
+            return split
+
+        return run
+
     with bus.open_session(listen=[endpoint]) as session:
-        runs = [replay(session) for _ in range(repeats)]
-        took, bank_s, cpu_s, published, unheard = min(runs)
-        _split("replay --reestimate --speed 0, headless, no subscriber", recorded_s, ticks, took, bank_s, cpu_s)
+        both("replay --reestimate --speed 0, headless, no subscriber", replayed(session))
+        published, unheard = counts[-1]
         print(f"  {published} messages out, {unheard} of them matched no subscriber (not encoded, not put)")
         context = multiprocessing.get_context("spawn")
         ready, stop, count = context.Event(), context.Event(), context.Value("q", 0)
@@ -189,15 +220,14 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
         while not probe.matching_status.matching:
             time.sleep(0.01)
         probe.undeclare()
-        runs = [replay(session) for _ in range(repeats)]
+        counts.clear()
+        both("replay --reestimate --speed 0, a subscriber process on margsuit/**", replayed(session))
         time.sleep(1.0)
         stop.set()
         process.join(30)
-        took, bank_s, cpu_s, published, unheard = min(runs)
-        _split("replay --reestimate --speed 0, a subscriber process on margsuit/**", recorded_s, ticks, took, bank_s, cpu_s)
-        print(f"  {published} messages out per run, {unheard} unheard; the subscriber got {count.value} of {published * repeats}")
-    with open_recording(path) as recording:
-        bank = reestimator_for(recording)._suit("suit0").bank
+        published, unheard = counts[-1]
+        print(f"  {published} messages out per run, {unheard} unheard; the subscriber got {count.value} of {sum(p for p, _ in counts)}")
+    bank = make_bank("marins", 15)
     gyr, acc, mag = np.zeros((15, 3)), np.tile([0.0, 0.0, 9.81], (15, 1)), np.tile([0.0, 20.0, -40.0], (15, 1))
     index, dt, valid = np.arange(15), np.full(15, 0.01), np.ones(15, dtype=bool)
     bank.update(index, gyr, acc, mag, dt, valid)
@@ -210,8 +240,8 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     per_call = min(per_call)
     print(
         f"baseline, bank.update alone for 15 sensors: {per_call * 1e3:.3f} ms per call; "
-        f"the bank alone bounds re-estimation at {1 / per_call / rate_hz:.1f} x real time, "
-        f"and 50 x needs bank + rest <= {1e3 / rate_hz / 50:.3f} ms per tick"
+        f"the bank alone bounds re-estimation at {1 / per_call / rate_hz:.1f} x real time (in one process, or in "
+        f"parallel when the rest costs less than the bank), and 50 x needs each stage <= {1e3 / rate_hz / 50:.3f} ms per tick"
     )
 
 

@@ -78,14 +78,22 @@ class MessageBlock:
     """The messages of one chunk (or one loose message record) in file order, as arrays over the
     chunk's decompressed bytes: no Python object per message until one is asked for."""
 
-    __slots__ = ("data", "channel", "log_time", "publish_time", "start", "end")
+    __slots__ = ("data", "channel", "log_time", "_publish_time", "start", "end")
 
-    def __init__(self, data: bytes, channel: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray, start: np.ndarray, end: np.ndarray):
+    def __init__(self, data: bytes, channel: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray | None, start: np.ndarray, end: np.ndarray):
         self.data = data
         self.channel = channel  # (n,) int64 channel ids
         self.log_time = log_time  # (n,) int64 ns
-        self.publish_time = publish_time  # (n,) int64 ns
+        self._publish_time = publish_time  # read from the heads when first asked for
         self.start, self.end = start, end  # (n,) int64: message i's data is data[start[i]:end[i]]
+
+    @property
+    def publish_time(self) -> np.ndarray:
+        """(n,) int64 ns."""
+        if self._publish_time is None:
+            at = self.start - _PUBLISH_FROM_END
+            self._publish_time = np.frombuffer(self.data, dtype=np.uint8)[at[:, None] + np.arange(8)].copy().view("<u8").reshape(-1).astype(np.int64)
+        return self._publish_time
 
     def __len__(self) -> int:
         return len(self.channel)
@@ -101,7 +109,8 @@ class MessageBlock:
 
     def take(self, rows: Any) -> MessageBlock:
         """The messages ``rows`` (an index array or a boolean mask) as a block."""
-        return MessageBlock(self.data, self.channel[rows], self.log_time[rows], self.publish_time[rows], self.start[rows], self.end[rows])
+        publish_time = None if self._publish_time is None else self._publish_time[rows]
+        return MessageBlock(self.data, self.channel[rows], self.log_time[rows], publish_time, self.start[rows], self.end[rows])
 
 
 @dataclass
@@ -402,6 +411,9 @@ _SCHEMA_OR_CHANNEL = (int(Opcode.SCHEMA), int(Opcode.CHANNEL))
 
 # A message record's head as it lies in a chunk: opcode, record length, channel, sequence, log and publish time.
 _HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
+_LOG_HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8")])
+_PUBLISH_AT = _LOG_HEAD_DTYPE.itemsize  # where a message record's publish time starts
+_PUBLISH_FROM_END = _HEAD_DTYPE.itemsize - _PUBLISH_AT  # ... counted back from where its data starts
 _INDEX_HEAD = struct.Struct("<HI")  # a MessageIndex record: channel id, byte length of its (log_time, offset) entries
 
 
@@ -411,18 +423,18 @@ def _chunk_block(body: bytes, indexes: list[bytes], wanted: np.ndarray | None, r
     if opened is None:
         return None
     data = opened[1]
-    offsets = _indexed_offsets(indexes, wanted)
-    block = None if offsets is None else _block_at(data, offsets, check=True)
+    indexed = _indexed_offsets(indexes, wanted)
+    block = None if indexed is None else _block_at(data, *indexed)
     if block is None:  # no (usable) index: walk the chunk
-        block = _block_at(data, _walk_chunk(data, remember), check=False)
+        block = _block_at(data, _walk_chunk(data, remember))
         if wanted is not None:
             block = block.take(np.isin(block.channel, wanted))
     return block
 
 
-def _indexed_offsets(indexes: list[bytes], wanted: np.ndarray | None) -> np.ndarray | None:
-    """Offsets (in file order) of the messages of the wanted channels by the chunk's message
-    index records; None when there are none or one is malformed."""
+def _indexed_offsets(indexes: list[bytes], wanted: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Offsets (in file order), channels and log times of the messages of the wanted channels by
+    the chunk's message index records; None when there are none or one is malformed."""
     if not indexes:
         return None
     parts = []
@@ -433,11 +445,15 @@ def _indexed_offsets(indexes: list[bytes], wanted: np.ndarray | None) -> np.ndar
         if length % 16 or _INDEX_HEAD.size + length > len(body):
             return None
         if wanted is None or channel in wanted:
-            entries = np.frombuffer(body, dtype="<u8", count=length // 8, offset=_INDEX_HEAD.size)
-            parts.append(entries[1::2])
-    offsets = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, dtype=np.int64)
-    offsets.sort()
-    return offsets
+            entries = np.frombuffer(body, dtype="<u8", count=length // 8, offset=_INDEX_HEAD.size).reshape(-1, 2)
+            parts.append((entries, channel))
+    if not parts:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    entries = np.concatenate([entries for entries, _ in parts]).astype(np.int64)
+    channels = np.concatenate([np.full(len(entries), channel, dtype=np.int64) for entries, channel in parts])
+    order = np.argsort(entries[:, 1], kind="stable")
+    return entries[order, 1], channels[order], entries[order, 0]
 
 
 def _walk_chunk(data: bytes, remember: Callable[[Any], None]) -> np.ndarray:
@@ -459,30 +475,33 @@ def _walk_chunk(data: bytes, remember: Callable[[Any], None]) -> np.ndarray:
     return np.array(offsets, dtype=np.int64)
 
 
-def _block_at(data: bytes, offsets: np.ndarray, check: bool) -> MessageBlock | None:
+def _block_at(data: bytes, offsets: np.ndarray, channels: np.ndarray | None = None, log_times: np.ndarray | None = None) -> MessageBlock | None:
     """The message records at ``offsets`` of a decompressed chunk as a block, their heads read in
-    one gather. ``check``: None unless every offset holds a whole message record (an index that
-    does not match the chunk); records cut at the chunk's end are dropped either way."""
-    size = _HEAD_DTYPE.itemsize
-    whole = offsets + size <= len(data)
+    one gather. With the ``channels`` and ``log_times`` an index gave: None unless every offset
+    holds a whole message record of that channel and log time (an index that does not match the
+    chunk). Without: records cut at the chunk's end are dropped."""
+    check = channels is not None
+    whole = offsets + _HEAD_DTYPE.itemsize <= len(data)
     if not whole.all():
         if check:
             return None
         offsets = offsets[whole]
     view = np.frombuffer(data, dtype=np.uint8)
-    heads = view[offsets[:, None] + np.arange(size)].view(_HEAD_DTYPE).reshape(-1)
+    # opcode, length, channel, sequence, log time: the head up to the publish time
+    heads = view[offsets[:, None] + np.arange(_PUBLISH_AT)].view(_LOG_HEAD_DTYPE).reshape(-1)
     end = offsets + _RECORD_HEAD.size + heads["length"].astype(np.int64)
-    fits = (end <= len(data)) & (heads["length"] >= _MESSAGE_HEAD.size)
-    if check and not (fits.all() and (heads["opcode"] == _MESSAGE_OPCODE).all()):
-        return None
-    if not fits.all():
+    fits = (end <= len(data)) & (heads["length"] >= _MESSAGE_HEAD.size) & (heads["opcode"] == _MESSAGE_OPCODE)
+    if check:
+        if not (fits.all() and np.array_equal(heads["channel"], channels) and np.array_equal(heads["log_time"].astype(np.int64), log_times)):
+            return None
+    elif not fits.all():
         offsets, heads, end = offsets[fits], heads[fits], end[fits]
     return MessageBlock(
         data,
         heads["channel"].astype(np.int64),
         heads["log_time"].astype(np.int64),
-        heads["publish_time"].astype(np.int64),
-        offsets + size,
+        None,
+        offsets + _HEAD_DTYPE.itemsize,
         end,
     )
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import gc
 import itertools
 import logging
 import multiprocessing
@@ -45,7 +46,7 @@ DEFAULT_FILTER = "marins"
 WORKER_ID = "reestimate"
 CALIBRATION = -1  # segment index of a feed event that is a calibration record
 PIECE = 1024  # messages of a chunk submitted at once when the banks run in parallel (~30-70 ticks of one suit)
-AHEAD = 3  # pieces submitted before the oldest is collected
+AHEAD = 8  # pieces submitted before the oldest is collected (~70 ms of one suit's bank calls: slack for a busy machine)
 _NAN3 = (float("nan"),) * 3
 
 
@@ -203,6 +204,17 @@ class _BankProcess:
     process that is itself waiting for its replies to be read."""
 
     def __init__(self, filter_name: str):
+        self._filter_name = filter_name
+        self._process: Any = None  # started on the first submit (after the caller's set-up, e.g. a GC freeze)
+        self.bank_s = 0.0
+        self.process_cpu_s = 0.0  # CPU time the bank process spent on the batches (unpacking them, the bank calls)
+        self._next = 0  # the next token
+        self._in_flight: collections.deque[tuple[int, int]] = collections.deque()  # (token, request bytes), replies come in this order
+        self._in_flight_bytes = 0
+        self._keep_from = 0  # replies of earlier tokens are dropped (a reset came after them)
+        self._done: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _start(self) -> None:
         context = multiprocessing.get_context("fork")
         request_reader, self._requests = context.Pipe(duplex=False)
         self._replies, reply_writer = context.Pipe(duplex=False)
@@ -210,7 +222,7 @@ class _BankProcess:
         _widen(reply_writer.fileno())
         self._process = context.Process(
             target=_serve_banks,
-            args=(request_reader, reply_writer, (self._requests, self._replies), filter_name),
+            args=(request_reader, reply_writer, (self._requests, self._replies), self._filter_name),
             name="margsuit-reestimate-banks",
             daemon=True,
         )
@@ -218,12 +230,6 @@ class _BankProcess:
         request_reader.close()
         reply_writer.close()
         self._finalizer = weakref.finalize(self, _end_bank_process, self._requests, self._replies, self._process)
-        self.bank_s = 0.0
-        self._next = 0  # the next token
-        self._in_flight: collections.deque[tuple[int, int]] = collections.deque()  # (token, request bytes), replies come in this order
-        self._in_flight_bytes = 0
-        self._keep_from = 0  # replies of earlier tokens are dropped (a reset came after them)
-        self._done: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def submit(self, ticks: Sequence[Tick]) -> int:
         token, self._next = self._next, self._next + 1
@@ -255,10 +261,13 @@ class _BankProcess:
         if reply[0] != "ok":
             raise RuntimeError(f"re-estimation: the filter bank process failed: {reply[1]}")
         self.bank_s += reply[4]
+        self.process_cpu_s += reply[5]
         if token >= self._keep_from:
             self._done[token] = reply[1:4]
 
     def _send(self, message: Any) -> int:
+        if self._process is None:
+            self._start()
         payload = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
         while self._in_flight and self._in_flight_bytes + len(payload) > self._capacity:
             self._receive()  # the pipe could fill: wait for the oldest reply first
@@ -270,12 +279,14 @@ class _BankProcess:
 
     def reset(self) -> None:
         """Fresh banks; the replies still to come are dropped as they arrive."""
-        self._send(("reset",))
+        if self._process is not None:
+            self._send(("reset",))
         self._keep_from = self._next
         self._done.clear()
 
     def close(self) -> None:
-        self._finalizer()
+        if self._process is not None:
+            self._finalizer()
 
 
 PIPE_BYTES = 1 << 20  # asked of each pipe (Linux lets a process have up to /proc/sys/fs/pipe-max-size, 1 MiB by default)
@@ -312,6 +323,9 @@ def _serve_banks(requests: Any, replies: Any, parent_ends: tuple[Any, ...], filt
     for end in parent_ends:
         end.close()  # so that the parent's ends closing is seen here
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    # What came with the fork stays out of the collector's sight: a full collection would walk
+    # (and so copy, page by page) the parent's whole heap, in the middle of a bank call.
+    gc.freeze()
     from margsuit.estimator import make_bank
 
     banks: dict[str, Any] = {}
@@ -326,6 +340,7 @@ def _serve_banks(requests: Any, replies: Any, parent_ends: tuple[Any, ...], filt
         if request[0] == "reset":
             banks.clear()
             continue
+        cpu = time.thread_time()
         try:
             _, suits, lengths, index, gyr, acc, mag, dt, mag_valid = request
             bounds = np.cumsum([0, *lengths]).tolist()
@@ -333,9 +348,11 @@ def _serve_banks(requests: Any, replies: Any, parent_ends: tuple[Any, ...], filt
                 (suit, index[a:b], gyr[a:b], acc[a:b], mag[a:b], dt[a:b], mag_valid[a:b])
                 for suit, a, b in zip(suits, bounds, bounds[1:])
             ]
-            reply: Any = ("ok", *_run_jobs(banks, make, jobs))
+            reply: Any = ["ok", *_run_jobs(banks, make, jobs), 0.0]
         except Exception as error:  # noqa: BLE001 - reported to the parent, which raises it
-            reply = ("error", f"{type(error).__name__}: {error}")
+            reply = ["error", f"{type(error).__name__}: {error}"]
+        if reply[0] == "ok":
+            reply[-1] = time.thread_time() - cpu
         try:
             replies.send_bytes(pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
         except OSError:
@@ -417,6 +434,11 @@ class Reestimator:
     def bank_s(self) -> float:
         """s spent inside bank.update (in the bank process when parallel), for the benchmark's time split."""
         return self._banks.bank_s
+
+    @property
+    def bank_process_cpu_s(self) -> float:
+        """CPU s of the bank process (0 when the banks run in this one)."""
+        return getattr(self._banks, "process_cpu_s", 0.0)
 
     def close(self) -> None:
         """End the bank process (if any); the Reestimator is not used after."""
@@ -740,33 +762,45 @@ def _outputs(ticks: list[Tick]) -> list[Output]:
 
 def reestimate_batches(recording: Any, reestimator: Reestimator, piece: int = 0, ahead: int = 0) -> Iterator[list[Tick]]:
     """Offline: the ticks of a scanned recording (imu and calibration channels) a piece of at most
-    ``piece`` messages of a chunk at a time (0: whole chunks), then the open ones. ``ahead``
-    pieces are submitted before the oldest is collected, so that a parallel Reestimator filters
-    them while this process does the postures (default: PIECE and AHEAD when parallel)."""
+    ``piece`` messages of a chunk at a time (0: whole chunks), then the open ones; a tick's tag is
+    the position in its chunk of the message that closed it. ``ahead`` pieces are submitted before
+    the oldest is collected, so that a parallel Reestimator filters them while this process does
+    the postures (default: PIECE and AHEAD when parallel)."""
     if reestimator.parallel:
         piece, ahead = piece or PIECE, ahead or AHEAD
-    routes: dict[int, tuple[str, int] | None] = {}
+    channels = recording.contents.channels
+    routes = {channel_id: _route(channel) for channel_id, channel in channels.items()}
+    names = sorted({route[0] for route in routes.values() if route is not None})
+    kinds = np.full(max(channels, default=-1) + 1, _NOT_READ, dtype=np.int64)  # channel -> segment index or CALIBRATION
+    suits = np.full(len(kinds), -1, dtype=np.int64)  # channel -> index into names
+    for channel_id, route in routes.items():
+        if route is not None:
+            kinds[channel_id], suits[channel_id] = route[1], names.index(route[0])
     pending: collections.deque[Pending] = collections.deque()
-    for batch in recording.batches():
-        for begin in range(0, len(batch), piece or len(batch)):
-            events: list[Event] = []
-            for position in range(begin, min(len(batch), begin + (piece or len(batch)))):
-                channel_id, _log_time, _publish_time, data = batch[position]
-                route = routes.get(channel_id, False)
-                if route is False:
-                    route = routes[channel_id] = _route(recording.contents.channels.get(channel_id))
-                if route is None:
-                    continue
-                if route[1] == CALIBRATION:
-                    data = messages.decode(CalibrationRecord, data)
-                events.append((position, route[0], route[1], data))
-            if events:
-                pending.append(reestimator.submit(events))
+    for block in recording.blocks():
+        channel = block.channel
+        known = channel < len(kinds)
+        kind = np.where(known, kinds[np.where(known, channel, 0)], _NOT_READ)
+        step = piece or len(block)
+        for begin in range(0, len(block), step):
+            here = kind[begin : begin + step]
+            imu = np.flatnonzero(here >= 0) + begin
+            calibrations = []
+            for row in (np.flatnonzero(here == CALIBRATION) + begin).tolist():
+                try:
+                    calibrations.append((row, names[suits[channel[row]]], messages.decode(CalibrationRecord, block.payload(row))))
+                except msgspec.DecodeError:
+                    log.warning("ignored a calibration record that does not decode")
+            if imu.size or calibrations:
+                pending.append(reestimator.submit_rows(imu, suits[channel[imu]], names, kind[imu], block.payloads(imu), calibrations))
             while len(pending) > ahead:
                 yield reestimator.collect(pending.popleft())
     while pending:
         yield reestimator.collect(pending.popleft())
     yield reestimator.finish_ticks()
+
+
+_NOT_READ = -2  # kind of a channel the re-estimation does not read
 
 
 def _route(channel: Any) -> tuple[str, int] | None:

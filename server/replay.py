@@ -186,7 +186,6 @@ class Replayer:
         self._route_suits = np.zeros(0, dtype=np.int64)  # route id -> index into _suit_names (re-estimated routes)
         self._suit_names: list[str] = []
         self._outputs: dict[str, tuple[list[_Route | None], _Route]] = {}  # suit -> orientation routes by segment, pose
-        self._output_ids: dict[str, np.ndarray] = {}  # suit -> the route ids of _outputs
         self._commands: collections.deque[messages.Command] = collections.deque()
         self._wake = threading.Event()
         self._state_seq = 0
@@ -265,7 +264,6 @@ class Replayer:
             expected = self.reestimator.expected_segments.get(suit, set()) if self.reestimator is not None else set()
             orientation = [self._key_route(bus.orientation_key(suit, segment)) if i in expected else None for i, segment in enumerate(SEGMENTS)]
             routes = self._outputs[suit] = orientation, self._key_route(bus.pose_key(suit))
-            self._output_ids[suit] = np.array([route.id for route in (*orientation, routes[1]) if route is not None], dtype=np.int64)
         return routes
 
     def _on_command(self, sample: Any) -> None:
@@ -477,6 +475,7 @@ class Replayer:
         heard = np.fromiter((route.heard for route in routes), dtype=bool, count=len(routes))
         ids = items.route[k:last]
         rows = np.flatnonzero(heard[ids])
+        listening: dict[str, bool] = {}
         sent = 0
         if rows.size:
             data = items.data
@@ -485,7 +484,7 @@ class Replayer:
             starts, ends, route_ids = items.start[rows].tolist(), items.end[rows].tolist(), items.route[rows].tolist()
             for row, start, end, route_id in zip(row_list, starts, ends, route_ids):
                 while ticks_at and ticks_at[0][0] < row:
-                    self._publish_ticks(ticks_at.popleft()[1], heard)
+                    self._publish_ticks(ticks_at.popleft()[1], listening)
                 route = routes[route_id]
                 payload = data[start:end]
                 if route.stream == "pose":
@@ -495,7 +494,7 @@ class Replayer:
                 route.publisher.put(payload)
                 sent += 1
         while ticks_at and ticks_at[0][0] < last:
-            self._publish_ticks(ticks_at.popleft()[1], heard)
+            self._publish_ticks(ticks_at.popleft()[1], listening)
         self.published += last - k
         self.unheard += last - k - sent
         self.position_ns = items.log_times[last - 1] - self.start_time
@@ -542,36 +541,35 @@ class Replayer:
         payloads = [data[a:b] for a, b in zip(items.start[rows].tolist(), items.end[rows].tolist())]
         return self.reestimator.submit_rows(rows, self._route_suits[route[imu]], self._suit_names, kinds[imu], payloads, calibrations)
 
-    def _publish_ticks(self, ticks: list, heard: np.ndarray | None = None) -> None:
-        """The orientations and pose of re-estimated ticks, on the keys someone listens to
-        (``heard``: which routes a subscriber matched when the send began)."""
+    def _publish_ticks(self, ticks: list, listening: dict[str, bool] | None = None) -> None:
+        """The orientations and pose of re-estimated ticks, on the keys someone listens to.
+        ``listening``: suit -> whether any of its output keys had a subscriber when the send began
+        (filled here as suits come up)."""
         for tick in ticks:
-            orientation_routes, pose_route = self._output_routes(tick.suit)
-            ids = self._output_ids.get(tick.suit)
-            if ids is None or ids.size and ids.max() >= len(heard if heard is not None else ()):
-                heard = None  # routes made since: ask each
-            if not (
-                heard[ids].any()
-                if heard is not None
-                else pose_route.heard or any(route.heard for route in orientation_routes if route is not None)
-            ):
-                self.unheard += len(tick.index) + 1  # nobody listens to this suit's outputs now
-                self.published += len(tick.index) + 1
+            suit = tick.suit
+            orientation_routes, pose_route = self._output_routes(suit)
+            count = len(tick.index) + 1
+            self.published += count
+            heard = None if listening is None else listening.get(suit)
+            if heard is None:
+                heard = pose_route.heard or any(route.heard for route in orientation_routes if route is not None)
+                if listening is not None:
+                    listening[suit] = heard
+            if not heard:
+                self.unheard += count  # nobody listens to this suit's outputs now
                 continue
-            for row, index in enumerate(tick.index.tolist()):
+            for (_, orientation), index in zip(tick.orientations(), tick.index.tolist()):
                 route = orientation_routes[index]
                 if route is None:
-                    route = orientation_routes[index] = self._key_route(bus.orientation_key(tick.suit, SEGMENTS[index]))
-                    self._output_ids[tick.suit] = np.append(self._output_ids[tick.suit], route.id)
+                    route = orientation_routes[index] = self._key_route(bus.orientation_key(suit, SEGMENTS[index]))
                 if route.heard:
-                    route.publisher.put(messages.encode(tick.orientation(row)))
+                    route.publisher.put(messages.encode(orientation))
                 else:
                     self.unheard += 1
             if pose_route.heard:
                 pose_route.publisher.put(messages.encode(tick.pose(source_ns=time.time_ns())))
             else:
                 self.unheard += 1
-            self.published += len(tick.index) + 1
 
     def _hold(self, stop: threading.Event) -> int | None:
         """At the end: paused until a seek (go there) or play (start again); None when stopped."""
