@@ -165,8 +165,9 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     recorded_s = ticks / rate_hz  # sensor time; the unpaced recording's own log times span less
     print(f"one suit, 15 sensors at {rate_hz:g} Hz, {recorded_s:g} s: {ticks} ticks, {len(items)} messages (imu + truth)")
     print(
-        f"{repeats} runs of each, one process and with the filter banks in a process of their own (parallel; "
-        f"this machine can: {can_run_in_parallel()}), alternating; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all"
+        f"{repeats} runs of each, one process and with the filter banks in a process of their own (parallel; the default "
+        f"now would be {'parallel' if can_run_in_parallel() else 'one process'}, load average {os.getloadavg()[0]:.1f} on "
+        f"{len(os.sched_getaffinity(0))} cores), alternating; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all"
     )
     modes = (("one process", False), ("parallel", True))
 

@@ -127,13 +127,20 @@ class Pending:
 
 
 def can_run_in_parallel() -> bool:
-    """Whether the banks get a process of their own: at least 2 cores to run on, and fork to start
-    it in milliseconds (spawn would take 0.2-0.3 s to import numpy and the filters again)."""
+    """Whether the banks get a process of their own (``parallel=None``): fork to start it in
+    milliseconds (spawn would take 0.2-0.3 s to import numpy and the filters again), at least 2
+    cores to run on, and one of them free by the 1-minute load average. On a machine busy with
+    other work the bank process would share a core with this one and lose to one process (here,
+    with 3-10 other jobs running: 0.5-1.1 x its speed)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:
         cores = os.cpu_count() or 1
-    return cores >= 2 and "fork" in multiprocessing.get_all_start_methods()
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = 0.0
+    return cores >= 2 and load < cores - 0.5 and "fork" in multiprocessing.get_all_start_methods()
 
 
 Job = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # suit, index, gyr, acc, mag, dt, mag_valid

@@ -13,7 +13,7 @@ from margsuit.estimator import quaternion
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
 from margsuit.server.mcap_io import open_recording
-from margsuit.server.reestimate import CALIBRATION, Reestimator, can_run_in_parallel, reestimate_batches, reestimator_for
+from margsuit.server.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
 from margsuit.server.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
@@ -262,7 +262,7 @@ def reestimated(server, client, path: str, speed: float = 0.0, parallel: bool | 
     collector = Collector(client)
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
     with Replayer(server, path, speed, reestimate=True, parallel=parallel) as replayer:
-        assert replayer.reestimator.parallel == (parallel if parallel is not None else can_run_in_parallel())
+        assert parallel is None or replayer.reestimator.parallel == parallel
         replayer.run(threading.Event())
     with open_recording(path) as recording:
         imu_count = sum(1 for m in recording.messages() if "/imu/" in m.topic)
