@@ -493,8 +493,11 @@ class Replayer:
                     payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
                 route.publisher.put(payload)
                 sent += 1
-        while ticks_at and ticks_at[0][0] < last:
-            self._publish_ticks(ticks_at.popleft()[1], listening)
+        if ticks_at and ticks_at[0][0] < last:
+            due = []
+            while ticks_at and ticks_at[0][0] < last:
+                due += ticks_at.popleft()[1]
+            self._publish_ticks(due, listening)
         self.published += last - k
         self.unheard += last - k - sent
         self.position_ns = items.log_times[last - 1] - self.start_time
