@@ -8,11 +8,16 @@ it, or when a sample of a later time arrives. dt of a segment's first sample is 
 live worker. Calibration: the one given, else the recorded one in force (metadata
 ``calibration``, then each ``margsuit/<suit>/calibration`` record as it comes by).
 
-Samples come in batches (``feed``: a chunk of a recording at a time): the JSON of a batch is
-decoded in one call, each suit's samples become arrays once, a tick is a slice of them, and
-the postures of all the batch's ticks are computed in one vectorised pass
-(``compute_postures``, equal to a loop of ``compute_posture``). Messages are built only on
+Samples come in batches (``feed``: a chunk of a recording at a time; ``submit_rows`` for
+columns): the JSON of a batch is decoded in one call, each suit's samples become arrays once, a
+tick is a slice of them, and the postures of all the batch's ticks are computed in one vectorised
+pass (``compute_postures``, equal to a loop of ``compute_posture``). Messages are built only on
 request (``Tick.orientations``, ``Tick.pose``), so that no one pays for those nobody reads.
+
+``feed`` is ``submit`` then ``collect``. With ``parallel`` the banks live in a forked process of
+their own that runs each submitted batch's bank calls, in order, while this process goes on
+(reading, decoding, postures, publishing); a caller submits a few batches ahead and collects them
+in order. The calls and their inputs are those of one process, and so are the results.
 """
 
 from __future__ import annotations

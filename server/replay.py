@@ -9,11 +9,12 @@ at ``STATE_HZ``. Control keys and per-suit commands of the recording are not rep
 are requests, and would start or stop things in the live session), nor the Foxglove channels.
 ``reestimate``: only the raw streams go out, orientations and poses are computed here again
 (server/reestimate.py), a chunk at a time at speed 0 and a little ahead of the schedule
-otherwise (the results depend on the file alone). ``raw_only``: only the raw streams, the
-live pool estimates.
+otherwise (the results depend on the file alone); with the banks in a process of their own, at
+speed 0 a few pieces of a chunk are submitted ahead of the one being sent. ``raw_only``: only the
+raw streams, the live pool estimates.
 
-The file is read a chunk at a time into plain (log_time, route, data) tuples; the messages
-that are due go out together, the clock and the commands are looked at between them. A
+The file is read a chunk at a time into arrays (log time, route, where the data lies); the
+messages that are due go out together, the clock and the commands are looked at between them. A
 key that no subscriber matches (Zenoh's matching status, kept up to date by a listener) is
 not put and its message not encoded: nobody would receive it.
 """
