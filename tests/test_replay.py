@@ -410,8 +410,10 @@ def test_parallel_reestimation_after_seeks_and_loops_is_that_of_a_fresh_run(pace
                 count = len(collector.items)
                 wait_until(lambda: len(collector.items) >= count + 40)  # noqa: B023
                 send_command(commands, "seek", position_s=seek)
+            # Poses of the run before the seek may still arrive after count is taken: wait for three
+            # runs' worth so that two whole runs follow the seek.
             count = len(collector.items)
-            wait_until(lambda: len(collector.items) >= count + 2 * len(reference))
+            wait_until(lambda: len(collector.items) >= count + 3 * len(reference))
         finally:
             stop.set()
             thread.join()
