@@ -344,7 +344,9 @@ class _Scratch:
         self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
         self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
-        self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
+        # [[P- + R, .], [[P-, z - x-]^T, dummy]] (lower triangle), factorised in the update
+        self.augmented = np.zeros((k, 2 * STATE_SIZE + 1, 2 * STATE_SIZE + 1))
+        self.augmented.reshape(k, -1)[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
         self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
 
@@ -694,17 +696,18 @@ class MarinsBank:
 
         # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
         # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
-        noisy = w.noisy
-        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, noisy)
-        right = w.right_last  # [P-, z - x-] filters-last (7, 8, k)
-        right[:, :STATE_SIZE] = covariance.transpose(1, 2, 0)
-        np.subtract(measured.T, x_predicted.T, out=right[:, STATE_SIZE])
-        whitened = sm.cholesky_whitened_rows(noisy, right)  # (k, 8, 7): [Y^T; y^T]
+        # All three from one Cholesky factorisation of [[S, .], [[P-, z - x-]^T, dummy]]: its lower-left
+        # block is [P-, z - x-]^T L^-T = [Y^T; y^T].
+        augmented = w.augmented
+        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, augmented[:, :STATE_SIZE, :STATE_SIZE])
+        augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE] = covariance
+        np.subtract(measured, x_predicted, out=augmented[:, 2 * STATE_SIZE, :STATE_SIZE])
+        whitened = sm.augmented_cholesky_rows(augmented, STATE_SIZE)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
         q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]
         updated = np.subtract(covariance, update[:, :STATE_SIZE], out=w.product)
-        symmetric = np.add(updated, updated.transpose(0, 2, 1), out=noisy)
+        symmetric = np.add(updated, updated.transpose(0, 2, 1), out=w.noisy)
         np.multiply(symmetric, 0.5, out=s.covariance)
 
     def _measurement_noise(self, w: _Scratch, q, acc_norm, mag_usable, covariance, out):

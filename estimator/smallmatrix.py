@@ -274,34 +274,39 @@ def whiten_last(augmented: np.ndarray, n: int) -> np.ndarray:
     return augmented[:, n:]
 
 
-def forward_substitute_rows_last(lower: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve L y = b for filters-last lower-triangular L (n, n, k), b (n, m, k): with the rows
-    scaled by their diagonal, y_i = b_i / L_ii - sum_j<i (L_ij / L_ii) y_j, one outer product
-    taken out of the rows below per row."""
-    n = lower.shape[0]
-    diagonal = lower.reshape(n * n, -1)[:: n + 1, None]  # (n, 1, k), a view
-    unit = lower / diagonal
-    y = b / diagonal
-    for i in range(n - 1):
-        y[i + 1 :] -= unit[i + 1 :, i, None] * y[i]
-    return y
+AUGMENTED_DUMMY = 1e100  # the trailing diagonal of an augmented matrix: its Schur complement stays positive
 
 
-def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
-    """(L^-1 b)^T with L L^T = a (SPD) for a (k, n, n) and b given filters-last (n, m, k):
-    LAPACK's Cholesky per filter (the kernel of np.linalg.cholesky, the same whatever k), then
-    the forward substitution filters-last (each step one pass over contiguous rows of k).
-    Contiguous (k, m, n). A filter whose a is not positive definite (or not finite) is
-    factorised by ``whiten_last`` instead, alone, so the others keep the result they would
-    have had without it."""
-    lower = _cholesky_lower_quiet(a)  # a failed factorisation is NaN, handled below
-    y = forward_substitute_rows_last(filters_last(lower), b_last)  # (n, m, k)
+def augmented_cholesky_rows(augmented: np.ndarray, n: int) -> np.ndarray:
+    """(L^-1 b)^T with L L^T = a (SPD) from augmented (k, n + m, n + m) whose lower triangle holds
+    [[a, .], [b^T, AUGMENTED_DUMMY I]]: one LAPACK Cholesky per filter (the kernel of
+    np.linalg.cholesky, the same whatever k) of the whole matrix, whose lower-left block is
+    b^T L^-T (the trailing block is a dummy, never read). Returns that (k, m, n) block, a view
+    of a new array. A filter whose a is not positive definite (or not finite) is factorised by
+    ``whiten_last`` instead, alone, so the others keep the result they would have had."""
+    lower = _cholesky_lower_quiet(augmented)  # a failed factorisation is NaN, handled below
+    rows_block = lower[:, n:, :n]
     failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
     if np.logical_or.reduce(failed):
         rows = np.flatnonzero(failed)
-        augmented = np.concatenate([a[rows], b_last[:, :, rows].transpose(2, 0, 1)], axis=2)
-        y[:, :, rows] = whiten_last(filters_last(augmented), a.shape[1])
-    return np.ascontiguousarray(y.transpose(2, 1, 0))
+        a = augmented[rows, :n, :n]
+        a = np.tril(a) + np.swapaxes(np.tril(a, -1), 1, 2)  # the lower triangle, as LAPACK reads it
+        b = np.swapaxes(augmented[rows, n:, :n], 1, 2)
+        whitened = whiten_last(filters_last(np.concatenate([a, b], axis=2)), n)  # (n, m, r)
+        rows_block[rows] = whitened.transpose(2, 1, 0)
+    return rows_block
+
+
+def cholesky_whitened_rows(a: np.ndarray, b_last: np.ndarray) -> np.ndarray:
+    """(L^-1 b)^T with L L^T = a (SPD) for a (k, n, n) and b given filters-last (n, m, k), (k, m, n),
+    through ``augmented_cholesky_rows``."""
+    k, n = a.shape[0], a.shape[1]
+    m = b_last.shape[1]
+    augmented = np.zeros((k, n + m, n + m))
+    augmented[:, :n, :n] = a
+    augmented[:, n:, :n] = b_last.transpose(2, 1, 0)
+    augmented.reshape(k, -1)[:, (n + m + 1) * n :: n + m + 1] = AUGMENTED_DUMMY
+    return augmented_cholesky_rows(augmented, n)
 
 
 def cholesky_whiten(a: np.ndarray, b: np.ndarray) -> np.ndarray:
