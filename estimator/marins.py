@@ -174,23 +174,27 @@ class MarinsState:
         return np.concatenate([np.asarray(getattr(self, name), dtype=float).reshape(n, end - begin) for name, _, begin, end in PACKED_LAYOUT], axis=1)
 
 
+# per-filter scalars: packed last, side by side, so that a step takes them as one filters-last block
+SCALAR_FIELDS = ("skipped_time", "rest_duration", "magnetic_dip", "magnetic_norm", "magnetic_reference_age", "candidate_dip", "candidate_norm", "disturbed_duration")
+
+
 def _packed_layout():
     """(name, per-filter shape, first column, end column) of every float field of MarinsState."""
     shapes = {"x": (STATE_SIZE,), "covariance": (STATE_SIZE, STATE_SIZE), "gyroscope_bias": (3,), "gyroscope_lowpass": (3,)}
     shapes |= {"accelerometer_lowpass": (3,), "gyroscope_orientation": (4,), "accelerometer_inertial_lowpass": (3,)}
+    names = [f.name for f in dataclasses.fields(MarinsState) if f.name != "initialised" and f.name not in SCALAR_FIELDS]
     layout, column = [], 0
-    for f in dataclasses.fields(MarinsState):
-        if f.name == "initialised":
-            continue
-        shape = shapes.get(f.name, ())
+    for name in names + list(SCALAR_FIELDS):
+        shape = shapes.get(name, ())
         size = int(np.prod(shape, dtype=int))
-        layout.append((f.name, shape, column, column + size))
+        layout.append((name, shape, column, column + size))
         column += size
     return tuple(layout), column
 
 
 PACKED_LAYOUT, PACKED_SIZE = _packed_layout()
 PACKED_COLUMNS = {name: begin for name, _, begin, _ in PACKED_LAYOUT}  # first column of each field
+SCALARS_BEGIN = PACKED_COLUMNS[SCALAR_FIELDS[0]]
 
 
 # --- quaternion algebra as constant tensors: each built from its formula on basis vectors ---------
@@ -261,6 +265,9 @@ def _transition(u):
 
 
 TRANSITION = sm.linear_tensor(_transition, 9)  # (9, 49)
+# [F, F^T] flattened (9, 98): F^T contiguous for the product F P F^T (a transposed operand costs
+# twice as much); every entry is one component of u times +-1 or 0, exact either way
+TRANSITION_AND_TRANSPOSE = np.concatenate([TRANSITION, TRANSITION.reshape(9, STATE_SIZE, STATE_SIZE).transpose(0, 2, 1).reshape(9, -1)], axis=1)
 
 
 def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -323,6 +330,15 @@ class _Views:
         self.quaternions = part[:, 3:11].reshape(-1, 2, 4)  # [q_E_S, q_I_S]
         begin = PACKED_COLUMNS["gyroscope_lowpass"]
         self.lowpasses = part[:, begin : begin + 6].reshape(-1, 2, 3)  # [gyroscope, accelerometer]
+        self.scalars = part[:, SCALARS_BEGIN:]  # (k, len(SCALAR_FIELDS))
+
+
+class _ScalarRows:
+    """The SCALAR_FIELDS of a call's filters as rows of one filters-last block (contiguous)."""
+
+    def __init__(self, block: np.ndarray) -> None:
+        for name, row in zip(SCALAR_FIELDS, block):
+            setattr(self, name, row)
 
 
 class _Scratch:
@@ -349,6 +365,8 @@ class _Scratch:
         self.augmented.reshape(k, -1)[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
         self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
+        self.scalars = np.empty((len(SCALAR_FIELDS), k))  # the step's scalars, filters last
+        self.rows = _ScalarRows(self.scalars)
 
 
 class MarinsBank:
@@ -590,9 +608,11 @@ class MarinsBank:
         s = v.state
         k = dt.shape[0]
         gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
-        if np.logical_or.reduce(s.skipped_time):  # time of NaN samples since the last one used
-            dt = dt + s.skipped_time
-            s.skipped_time[:] = 0.0
+        t = w.rows  # the scalar fields, contiguous rows of w.scalars (put back at the end)
+        np.copyto(w.scalars, v.scalars.T)
+        if np.logical_or.reduce(t.skipped_time):  # time of NaN samples since the last one used
+            dt = dt + t.skipped_time
+            t.skipped_time[:] = 0.0
         dt_column = dt[:, None]
         # 1 - e^(dt c) of every first-order process at once: [rate decay, its square, acceleration
         # low-pass, rest filter, bias average]
@@ -627,14 +647,14 @@ class MarinsBank:
         u[:, 0] = decay
         np.multiply(0.5 * dt_column, v.q, out=u[:, 1:5])
         u[:, 5:] = increments[:, 0]
-        transition = np.matmul(u[:, None, :], TRANSITION).reshape(k, STATE_SIZE, STATE_SIZE)
+        transitions = np.matmul(u[:, None, :], TRANSITION_AND_TRANSPOSE).reshape(k, 2, STATE_SIZE, STATE_SIZE)  # F, F^T
         product = np.matmul((quaternions[:, :, :, None] * increments[:, :, None, :]).reshape(k, pairs, 16), HAMILTON)
         np.divide(product, np.sqrt(np.vecdot(product, product))[:, :, None], out=quaternions)  # normalised
         x_predicted = s.x  # holds the prediction until the update
         rate_predicted, q_predicted = v.rate, v.q
         rate_predicted *= decay[:, None]
         # P- = F P F^T + Q  (eqs. 9-15, discretised for the measured interval dt)
-        covariance = np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=w.predicted)
+        covariance = np.matmul(np.matmul(transitions[:, 0], s.covariance, out=w.product), transitions[:, 1], out=w.predicted)
         flat = covariance.reshape(k, STATE_SIZE * STATE_SIZE)
         rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
         flat[:, RATE_DIAGONAL] += rate_variance[:, None]
@@ -667,11 +687,11 @@ class MarinsBank:
         acc_norm = norms[:, 0]
         body = vectors / norms[:, :, None]  # [up, field direction] in the sensor frame
         if p.estimate_magnetic_reference:
-            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
+            mag_usable = self._update_magnetic_reference(w, t, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
 
         # --- measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking) ---
         mag_weight = mag_usable * p.magnetometer_weight
-        earth = self._earth(w, s.magnetic_dip)
+        earth = self._earth(w, t.magnetic_dip)
         q_measured = self._fit(w, q_predicted, body, earth, mag_weight, p.fit_iterations, start_is_unit=True)
         if any_gap:
             # after a gap the prediction may be far off: fit as on a first sample (from the closed
@@ -709,6 +729,7 @@ class MarinsBank:
         updated = np.subtract(covariance, update[:, :STATE_SIZE], out=w.product)
         symmetric = np.add(updated, updated.transpose(0, 2, 1), out=w.noisy)
         np.multiply(symmetric, 0.5, out=s.covariance)
+        np.copyto(v.scalars, w.scalars.T)
 
     def _measurement_noise(self, w: _Scratch, q, acc_norm, mag_usable, covariance, out):
         """covariance + R into ``out`` (k, 7, 7). R: gyroscope block, then the fitted quaternion's
@@ -761,7 +782,7 @@ class MarinsBank:
         np.subtract(inputs[:, :2], lowpasses, out=deviations[:, :2])
         deviations[:, 2] = s.gyroscope_lowpass
         still = np.logical_and.reduce(np.vecdot(deviations, deviations) < self._coefficients.rest_limits, axis=1)
-        rest = s.rest_duration
+        rest = w.rows.rest_duration
         rest += dt
         rest *= still  # zero when moving
         at_rest = rest > p.rest_time
@@ -772,7 +793,7 @@ class MarinsBank:
             s.gyroscope_bias += beta * (s.gyroscope_lowpass - s.gyroscope_bias)
         return at_rest
 
-    def _update_magnetic_reference(self, w: _Scratch, s: MarinsState, vertical_row, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap, at_rest):
+    def _update_magnetic_reference(self, w: _Scratch, s: _ScalarRows, vertical_row, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap, at_rest):
         """Average the field's dip (in the predicted earth frame) and strength while undisturbed;
         reject disturbed samples; adopt a new, steady field after a while. Returns usable rows.
         After a gap the prediction says nothing about the dip: only the strength is checked."""
@@ -804,11 +825,10 @@ class MarinsBank:
             learn &= ~gap
         if np.logical_or.reduce(learn):
             age = s.magnetic_reference_age + dt
-            alpha = np.where(learn, np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 0.0)
-            alpha = np.minimum(alpha, 1.0)
-            s.magnetic_dip[:] = np.where(learn, s.magnetic_dip + alpha * (dip - s.magnetic_dip), s.magnetic_dip)
-            s.magnetic_norm[:] = np.where(learn, s.magnetic_norm + alpha * (mag_norm - s.magnetic_norm), s.magnetic_norm)
-            s.magnetic_reference_age[:] = np.where(learn, age, s.magnetic_reference_age)
+            alpha = np.minimum(np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 1.0)
+            np.copyto(s.magnetic_dip, s.magnetic_dip + alpha * (dip - s.magnetic_dip), where=learn)
+            np.copyto(s.magnetic_norm, s.magnetic_norm + alpha * (mag_norm - s.magnetic_norm), where=learn)
+            np.copyto(s.magnetic_reference_age, age, where=learn)
         if not np.logical_or.reduce(disturbed):  # nothing under test: the candidate restarts with the next disturbance
             s.disturbed_duration[:] = 0.0
             return mag_usable
