@@ -195,6 +195,7 @@ def _packed_layout():
 PACKED_LAYOUT, PACKED_SIZE = _packed_layout()
 PACKED_COLUMNS = {name: begin for name, _, begin, _ in PACKED_LAYOUT}  # first column of each field
 SCALARS_BEGIN = PACKED_COLUMNS[SCALAR_FIELDS[0]]
+MAGNETIC_REFERENCE_ROWS = slice(SCALAR_FIELDS.index("magnetic_dip"), SCALAR_FIELDS.index("magnetic_norm") + 1)  # [dip, strength], side by side
 
 
 # --- quaternion algebra as constant tensors: each built from its formula on basis vectors ---------
@@ -354,7 +355,8 @@ class _Scratch:
         self.earth = np.zeros((k, 2, 3))  # [gravity, field] in the earth frame (ENU, magnetic north)
         self.earth[:, 0, 2] = 1.0
         self.fit_weights = np.ones((k, 2, 1, 1))
-        self.field_deviations = np.empty((k, 2))
+        self.field = np.empty((2, k))  # the measured field's [dip, strength]
+        self.field_deviations = np.empty((2, k))
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
         self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
@@ -799,8 +801,12 @@ class MarinsBank:
         reject disturbed samples; adopt a new, steady field after a while. Returns usable rows.
         After a gap the prediction says nothing about the dip: only the strength is checked."""
         p = self.params
-        # dip from the earth-frame vertical of the field: (M(q) m)_z = third row of M(q) . m
-        dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0))
+        # dip from the earth-frame vertical of the field: (M(q) m)_z = third row of M(q) . m;
+        # [dip, strength] as the rows of one block, beside the reference's [dip, strength] rows
+        field = w.field
+        dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0), out=field[0])
+        field[1] = mag_norm
+        mag_norm = field[1]
         if not np.logical_and.reduce(s.magnetic_norm == s.magnetic_norm):  # NaN until known
             fresh = mag_usable & np.isnan(s.magnetic_norm)  # first field of a 6-axis start
             s.magnetic_dip[:] = np.where(fresh, dip, s.magnetic_dip)
@@ -809,14 +815,14 @@ class MarinsBank:
         else:
             reference_norm = s.magnetic_norm
         # disturbed: strength or dip off the reference (the dip not after a gap)
-        deviations = w.field_deviations
-        np.divide(mag_norm, reference_norm, out=deviations[:, 0])
-        deviations[:, 0] -= 1.0
-        np.subtract(dip, s.magnetic_dip, out=deviations[:, 1])
-        far = np.abs(deviations) > self._field_tolerances
+        deviations = w.field_deviations  # (2, k): strength ratio - 1, dip difference
+        np.divide(mag_norm, reference_norm, out=deviations[0])
+        deviations[0] -= 1.0
+        np.subtract(dip, s.magnetic_dip, out=deviations[1])
+        far = np.abs(deviations) > self._field_tolerances[:, None]
         if gap is not None:  # None: no gap in this call
-            far[:, 1] &= ~gap
-        far = np.logical_or.reduce(far, axis=1)
+            far[1] &= ~gap
+        far = far[0] | far[1]
         disturbed = mag_usable & far
         # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
         calm = at_rest if at_rest is not None else np.abs(acc_norm - p.gravity) < 0.5
@@ -827,8 +833,8 @@ class MarinsBank:
         if np.logical_or.reduce(learn):
             age = s.magnetic_reference_age + dt
             alpha = np.minimum(np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 1.0)
-            np.copyto(s.magnetic_dip, s.magnetic_dip + alpha * (dip - s.magnetic_dip), where=learn)
-            np.copyto(s.magnetic_norm, s.magnetic_norm + alpha * (mag_norm - s.magnetic_norm), where=learn)
+            reference = w.scalars[MAGNETIC_REFERENCE_ROWS]  # [dip, strength]
+            np.copyto(reference, reference + alpha * (field - reference), where=learn)
             np.copyto(s.magnetic_reference_age, age, where=learn)
         if not np.logical_or.reduce(disturbed):  # nothing under test: the candidate restarts with the next disturbance
             s.disturbed_duration[:] = 0.0
