@@ -280,7 +280,7 @@ def _exp_half(rotation: np.ndarray) -> np.ndarray:
     """exp([0, rotation / 2]) for rotation vectors (..., 3), rad: (..., 4)."""
     angle = np.sqrt(np.vecdot(rotation, rotation))
     half = 0.5 * angle
-    if np.minimum.reduce(angle, axis=None) < 1e-9:
+    if np.count_nonzero(angle < 1e-9):  # count_nonzero: the cheapest any/all test
         small = angle < 1e-9
         scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     else:
@@ -417,7 +417,7 @@ class MarinsBank:
         if dt.shape != (k,):
             dt = np.full(k, dt)
         dt = np.fmax(dt, 0.0)  # NaN, inf and negative intervals count 0
-        if np.maximum.reduce(dt) == np.inf:
+        if np.count_nonzero(dt == np.inf):
             dt = np.where(dt < np.inf, dt, 0.0)
         # usable: finite gyro, a finite non-zero accelerometer (magnetometer: flagged valid too)
         squares = np.vecdot(inputs, inputs)  # |gyr|^2, |acc|^2, |mag|^2, NaN or inf where a component is
@@ -426,7 +426,7 @@ class MarinsBank:
         mag_usable = fine[:, 2] & np.asarray(mag_valid, dtype=bool)
         started = self._initialised[idx]
 
-        if np.logical_and.reduce(usable & started):  # the steady state: every filter tracking
+        if np.count_nonzero(usable & started) == k:  # the steady state: every filter tracking
             if k <= CHUNK:
                 return self._track(idx, part, views, scratch, inputs, dt, mag_usable)
             outputs = []
@@ -456,7 +456,7 @@ class MarinsBank:
         (the same arithmetic on rows of the same strides: the same bits)."""
         k = idx.shape[0]
         first = int(idx[0])
-        if 0 <= first <= self.n - k and np.logical_and.reduce(idx == self._slots[first : first + k]):
+        if 0 <= first <= self.n - k and np.count_nonzero(idx == self._slots[first : first + k]) == k:
             key = (first, k)
             if key not in self._ranges:
                 if len(self._ranges) > 64:
@@ -613,7 +613,7 @@ class MarinsBank:
         gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
         t = w.rows  # the scalar fields, contiguous rows of w.scalars (put back at the end)
         np.copyto(w.scalars, v.scalars.T)
-        if np.logical_or.reduce(t.skipped_time):  # time of NaN samples since the last one used
+        if np.count_nonzero(t.skipped_time):  # time of NaN samples since the last one used
             dt = dt + t.skipped_time
             t.skipped_time[:] = 0.0
         dt_column = dt[:, None]
@@ -626,7 +626,7 @@ class MarinsBank:
         lowpass = p.acceleration_lowpass_time > 0.0
         if p.gap_time > 0.0:
             gap = dt > p.gap_time
-            any_gap = np.logical_or.reduce(gap)
+            any_gap = np.count_nonzero(gap) > 0
         else:
             gap, any_gap = None, False
 
@@ -685,7 +685,7 @@ class MarinsBank:
         else:
             w.vectors_acc[:] = raw_acc
         w.vectors_mag[:] = mag
-        if not np.logical_and.reduce(mag_usable):
+        if np.count_nonzero(mag_usable) < mag_usable.size:
             vectors[~mag_usable, 1] = UNIT_Z  # finite, weighs nothing
         norms = np.sqrt(np.vecdot(vectors, vectors))
         acc_norm = norms[:, 0]
@@ -741,7 +741,7 @@ class MarinsBank:
         k = q.shape[0]
         if not p.decoupled_noise:
             np.add(covariance, self._coefficients.isotropic_noise, out=out)
-            if not np.logical_and.reduce(mag_usable):
+            if np.count_nonzero(mag_usable) < mag_usable.size:
                 # no field: the fit keeps the predicted heading; say so in R, not only in z
                 heading = earth_tangent(q)[:, :, 2]  # dq = 1/2 Xi delta
                 out[:, 3:, 3:] += (0.25 * LARGE_DEVIATION**2 * (~mag_usable).astype(float))[:, None, None] * (heading[:, :, None] * heading[:, None, :])
@@ -789,7 +789,7 @@ class MarinsBank:
         rest += dt
         rest *= still  # zero when moving
         at_rest = rest > p.rest_time
-        if np.logical_or.reduce(at_rest):
+        if np.count_nonzero(at_rest):
             # the mean over this rest so far, then an average over the last bias_time
             averaged = np.maximum(rest - p.rest_time, dt)
             beta = np.where(at_rest, np.maximum(dt / averaged, fading[:, 4]), 0.0)[:, None]
@@ -807,7 +807,7 @@ class MarinsBank:
         dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0), out=field[0])
         field[1] = mag_norm
         mag_norm = field[1]
-        if not np.logical_and.reduce(s.magnetic_norm == s.magnetic_norm):  # NaN until known
+        if np.count_nonzero(s.magnetic_norm == s.magnetic_norm) < s.magnetic_norm.size:  # NaN until known
             fresh = mag_usable & np.isnan(s.magnetic_norm)  # first field of a 6-axis start
             s.magnetic_dip[:] = np.where(fresh, dip, s.magnetic_dip)
             s.magnetic_norm[:] = np.where(fresh, mag_norm, s.magnetic_norm)
@@ -830,13 +830,13 @@ class MarinsBank:
         learn &= ~far
         if gap is not None:
             learn &= ~gap
-        if np.logical_or.reduce(learn):
+        if np.count_nonzero(learn):
             age = s.magnetic_reference_age + dt
             alpha = np.minimum(np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 1.0)
             reference = w.scalars[MAGNETIC_REFERENCE_ROWS]  # [dip, strength]
             np.copyto(reference, reference + alpha * (field - reference), where=learn)
             np.copyto(s.magnetic_reference_age, age, where=learn)
-        if not np.logical_or.reduce(disturbed):  # nothing under test: the candidate restarts with the next disturbance
+        if not np.count_nonzero(disturbed):  # nothing under test: the candidate restarts with the next disturbance
             s.disturbed_duration[:] = 0.0
             return mag_usable
         # a new field: steady (close to the candidate) for magnetic_new_field_time -> the reference

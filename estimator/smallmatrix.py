@@ -287,7 +287,7 @@ def augmented_cholesky_rows(augmented: np.ndarray, n: int) -> np.ndarray:
     lower = _cholesky_lower_quiet(augmented)  # a failed factorisation is NaN, handled below
     rows_block = lower[:, n:, :n]
     failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
-    if np.logical_or.reduce(failed):
+    if np.count_nonzero(failed):
         rows = np.flatnonzero(failed)
         a = augmented[rows, :n, :n]
         a = np.tril(a) + np.swapaxes(np.tril(a, -1), 1, 2)  # the lower triangle, as LAPACK reads it
