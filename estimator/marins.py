@@ -366,6 +366,7 @@ class _Scratch:
         self.augmented = np.zeros((k, 2 * STATE_SIZE + 1, 2 * STATE_SIZE + 1))
         self.augmented_flat = self.augmented.reshape(k, -1)  # a view
         self.augmented_flat[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
+        self.factor = np.empty_like(self.augmented)  # its Cholesky factor
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
         self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
         self.scalars = np.empty((len(SCALAR_FIELDS), k))  # the step's scalars, filters last
@@ -725,7 +726,7 @@ class MarinsBank:
         augmented = w.augmented
         self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, augmented[:, :STATE_SIZE, :STATE_SIZE])
         np.subtract(measured, x_predicted, out=augmented[:, 2 * STATE_SIZE, :STATE_SIZE])
-        whitened = sm.augmented_cholesky_rows(augmented, STATE_SIZE)  # (k, 8, 7): [Y^T; y^T]
+        whitened = sm.augmented_cholesky_rows(augmented, STATE_SIZE, w.factor)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
         q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]

@@ -22,20 +22,24 @@ except Exception:  # a numpy whose private module differs: the public wrappers, 
     _lapack = None
 
 
-def cholesky_lower(a: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor of each (n, n) matrix of a stack; NaN for one that is not SPD."""
+def cholesky_lower(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Lower Cholesky factor of each (n, n) matrix of a stack; NaN for one that is not SPD.
+    ``out``: an array of a's shape to write it into (saves an allocation at large k)."""
     if _lapack is not None:
-        return _lapack.cholesky_lo(a, signature="d->d")
+        return _lapack.cholesky_lo(a, signature="d->d", out=out)
     try:
-        return np.linalg.cholesky(a)
+        lower = np.linalg.cholesky(a)
     except np.linalg.LinAlgError:
-        out = np.full_like(a, np.nan)
+        lower = np.full_like(a, np.nan)
         for i in range(a.shape[0]):
             try:
-                out[i] = np.linalg.cholesky(a[i])
+                lower[i] = np.linalg.cholesky(a[i])
             except np.linalg.LinAlgError:
                 pass
-        return out
+    if out is None:
+        return lower
+    out[...] = lower
+    return out
 
 
 def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -277,14 +281,15 @@ def whiten_last(augmented: np.ndarray, n: int) -> np.ndarray:
 AUGMENTED_DUMMY = 1e100  # the trailing diagonal of an augmented matrix: its Schur complement stays positive
 
 
-def augmented_cholesky_rows(augmented: np.ndarray, n: int) -> np.ndarray:
+def augmented_cholesky_rows(augmented: np.ndarray, n: int, out: np.ndarray | None = None) -> np.ndarray:
     """(L^-1 b)^T with L L^T = a (SPD) from augmented (k, n + m, n + m) whose lower triangle holds
     [[a, .], [b^T, AUGMENTED_DUMMY I]]: one LAPACK Cholesky per filter (the kernel of
     np.linalg.cholesky, the same whatever k) of the whole matrix, whose lower-left block is
     b^T L^-T (the trailing block is a dummy, never read). Returns that (k, m, n) block, a view
     of a new array. A filter whose a is not positive definite (or not finite) is factorised by
-    ``whiten_last`` instead, alone, so the others keep the result they would have had."""
-    lower = _cholesky_lower_quiet(augmented)  # a failed factorisation is NaN, handled below
+    ``whiten_last`` instead, alone, so the others keep the result they would have had.
+    ``out``: an array of augmented's shape for the factor (the block returned is a view of it)."""
+    lower = _cholesky_lower_quiet(augmented, out)  # a failed factorisation is NaN, handled below
     rows_block = lower[:, n:, :n]
     failed = np.isnan(lower[:, -1, -1])  # NaN anywhere reaches the last pivot
     if np.count_nonzero(failed):
