@@ -360,12 +360,11 @@ class _Scratch:
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
         self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
+        self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
-        # [[P- + R, .], [[P-, z - x-]^T, dummy]] (lower triangle), factorised in the update; P- is
-        # predicted into it
+        # [[P- + R, .], [[P-, z - x-]^T, dummy]] (lower triangle), factorised in the update
         self.augmented = np.zeros((k, 2 * STATE_SIZE + 1, 2 * STATE_SIZE + 1))
-        self.augmented_flat = self.augmented.reshape(k, -1)  # a view
-        self.augmented_flat[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
+        self.augmented.reshape(k, -1)[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
         self.factor = np.empty_like(self.augmented)  # its Cholesky factor
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
         self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
@@ -658,16 +657,15 @@ class MarinsBank:
         rate_predicted, q_predicted = v.rate, v.q
         rate_predicted *= decay[:, None]
         # P- = F P F^T + Q  (eqs. 9-15, discretised for the measured interval dt)
-        # written straight into its block of the update's augmented matrix (no copy)
-        covariance = np.matmul(np.matmul(transitions[:, 0], s.covariance, out=w.product), transitions[:, 1], out=w.augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE])
-        flat = w.augmented_flat  # P-'s diagonal: the diagonal of its block
+        covariance = np.matmul(np.matmul(transitions[:, 0], s.covariance, out=w.product), transitions[:, 1], out=w.predicted)
+        flat = covariance.reshape(k, STATE_SIZE * STATE_SIZE)
         rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
-        flat[:, AUGMENTED_RATE_DIAGONAL] += rate_variance[:, None]
+        flat[:, RATE_DIAGONAL] += rate_variance[:, None]
         if p.orientation_walk > 0.0 or p.rate_noise_in_orientation:
             # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T)
             walk = dt * (c.walk[0] + c.walk[1] * rate_variance * dt)
             covariance[:, 3:, 3:] -= (walk[:, None] * q_predicted)[:, :, None] * q_predicted[:, None, :]
-            flat[:, AUGMENTED_QUATERNION_DIAGONAL] += walk[:, None]
+            flat[:, QUATERNION_DIAGONAL] += walk[:, None]
 
         # --- the vectors to fit: accelerometer (low-passed in frame I) and magnetometer ---
         vectors = w.vectors
@@ -725,6 +723,7 @@ class MarinsBank:
         # block is [P-, z - x-]^T L^-T = [Y^T; y^T].
         augmented = w.augmented
         self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, augmented[:, :STATE_SIZE, :STATE_SIZE])
+        augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE] = covariance  # (a contiguous P- is cheaper to work on at large k)
         np.subtract(measured, x_predicted, out=augmented[:, 2 * STATE_SIZE, :STATE_SIZE])
         whitened = sm.augmented_cholesky_rows(augmented, STATE_SIZE, w.factor)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
@@ -866,9 +865,6 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 RATE_DIAGONAL = slice(0, 17, 8)  # the rate diagonal of a flattened 7 x 7 matrix (a view)
 QUATERNION_DIAGONAL = slice(24, 49, 8)
-_AUGMENTED = 2 * STATE_SIZE + 1  # rows of the update's augmented matrix
-AUGMENTED_RATE_DIAGONAL = slice(STATE_SIZE * _AUGMENTED, STATE_SIZE * _AUGMENTED + 3 * (_AUGMENTED + 1), _AUGMENTED + 1)  # of its P- block, flattened
-AUGMENTED_QUATERNION_DIAGONAL = slice(STATE_SIZE * _AUGMENTED + 3 * (_AUGMENTED + 1), STATE_SIZE * _AUGMENTED + STATE_SIZE * (_AUGMENTED + 1), _AUGMENTED + 1)
 GAUSS_NEWTON_PRIOR = 1e-6  # mu, the weight of the fit's prior
 GAUSS_NEWTON_PRIOR_MATRIX = np.concatenate([GAUSS_NEWTON_PRIOR * np.eye(4), np.zeros((4, 1))], axis=1)  # [mu I, 0]
 TRACE_COLUMNS = slice(PACKED_COLUMNS["covariance"], PACKED_COLUMNS["covariance"] + STATE_SIZE * STATE_SIZE, STATE_SIZE + 1)  # the covariance diagonal in a packed row
