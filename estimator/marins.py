@@ -27,8 +27,11 @@ when the call's slots are a contiguous run in order); the quaternion algebra is
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
 (one numpy call for all filters, the same kernel for each filter whatever their number); the
 exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
-as a pair; the Kalman update is one LAPACK Cholesky factorisation per filter and one forward
-substitution with the filters last (long contiguous rows); buffers of each call size are reused.
+as a pair; the Kalman update is one LAPACK Cholesky factorisation per filter of the augmented
+matrix [[S, .], [[P-, z - x-]^T, dummy]] (15 x 15), whose lower-left block is the whitened
+[P-, z - x-], and one stacked product; the per-filter scalars are packed side by side and stepped
+as one filters-last block; any/all tests use np.count_nonzero (0.2 us against ~1 us for a ufunc
+reduce); buffers of each call size are reused.
 """
 
 from __future__ import annotations
