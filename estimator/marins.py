@@ -755,11 +755,15 @@ class MarinsBank:
             excess = acc_norm - p.gravity
             if p.acceleration_tolerance > 0.0:
                 inclination = inclination * (1.0 + np.square(excess / p.acceleration_tolerance))
+            else:
+                inclination = np.full(k, inclination)
             if p.acceleration_gate > 0.0:
-                inclination = np.where(np.abs(excess) > p.acceleration_gate, LARGE_DEVIATION**2, inclination)
+                gated = np.abs(excess) > p.acceleration_gate
+                if np.count_nonzero(gated):
+                    inclination = np.where(gated, LARGE_DEVIATION**2, inclination)
         else:
             inclination = np.full(k, inclination)
-        heading = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
+        heading = p.heading_noise**2 if np.count_nonzero(mag_usable) == k else np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
         # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + 1/4 inclination_noise^2 q q^T
         # (radial: tiny, the fit and the prediction are both unit), Xi = [e_x q, e_y q, e_z q].
         # {q, e_x q, e_y q, e_z q} is orthonormal for unit q, so Xi_x Xi_x^T + Xi_y Xi_y^T =
