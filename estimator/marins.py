@@ -27,8 +27,11 @@ when the call's slots are a contiguous run in order); the quaternion algebra is
 constant tensors read off the formulas below on basis vectors, applied with stacked matmul
 (one numpy call for all filters, the same kernel for each filter whatever their number); the
 exponentials of all first-order processes are one call; q_E_S and the gyro's q_I_S are stepped
-as a pair; the Kalman update is one LAPACK Cholesky factorisation per filter and one forward
-substitution with the filters last (long contiguous rows); buffers of each call size are reused.
+as a pair; the Kalman update is one LAPACK Cholesky factorisation per filter of the augmented
+matrix [[S, .], [[P-, z - x-]^T, dummy]] (15 x 15), whose lower-left block is the whitened
+[P-, z - x-], and one stacked product; the per-filter scalars are packed side by side and stepped
+as one filters-last block; any/all tests use np.count_nonzero (0.2 us against ~1 us for a ufunc
+reduce); buffers of each call size are reused.
 """
 
 from __future__ import annotations
@@ -174,23 +177,28 @@ class MarinsState:
         return np.concatenate([np.asarray(getattr(self, name), dtype=float).reshape(n, end - begin) for name, _, begin, end in PACKED_LAYOUT], axis=1)
 
 
+# per-filter scalars: packed last, side by side, so that a step takes them as one filters-last block
+SCALAR_FIELDS = ("skipped_time", "rest_duration", "magnetic_dip", "magnetic_norm", "magnetic_reference_age", "candidate_dip", "candidate_norm", "disturbed_duration")
+
+
 def _packed_layout():
     """(name, per-filter shape, first column, end column) of every float field of MarinsState."""
     shapes = {"x": (STATE_SIZE,), "covariance": (STATE_SIZE, STATE_SIZE), "gyroscope_bias": (3,), "gyroscope_lowpass": (3,)}
     shapes |= {"accelerometer_lowpass": (3,), "gyroscope_orientation": (4,), "accelerometer_inertial_lowpass": (3,)}
+    names = [f.name for f in dataclasses.fields(MarinsState) if f.name != "initialised" and f.name not in SCALAR_FIELDS]
     layout, column = [], 0
-    for f in dataclasses.fields(MarinsState):
-        if f.name == "initialised":
-            continue
-        shape = shapes.get(f.name, ())
+    for name in names + list(SCALAR_FIELDS):
+        shape = shapes.get(name, ())
         size = int(np.prod(shape, dtype=int))
-        layout.append((f.name, shape, column, column + size))
+        layout.append((name, shape, column, column + size))
         column += size
     return tuple(layout), column
 
 
 PACKED_LAYOUT, PACKED_SIZE = _packed_layout()
 PACKED_COLUMNS = {name: begin for name, _, begin, _ in PACKED_LAYOUT}  # first column of each field
+SCALARS_BEGIN = PACKED_COLUMNS[SCALAR_FIELDS[0]]
+MAGNETIC_REFERENCE_ROWS = slice(SCALAR_FIELDS.index("magnetic_dip"), SCALAR_FIELDS.index("magnetic_norm") + 1)  # [dip, strength], side by side
 
 
 # --- quaternion algebra as constant tensors: each built from its formula on basis vectors ---------
@@ -261,6 +269,9 @@ def _transition(u):
 
 
 TRANSITION = sm.linear_tensor(_transition, 9)  # (9, 49)
+# [F, F^T] flattened (9, 98): F^T contiguous for the product F P F^T (a transposed operand costs
+# twice as much); every entry is one component of u times +-1 or 0, exact either way
+TRANSITION_AND_TRANSPOSE = np.concatenate([TRANSITION, TRANSITION.reshape(9, STATE_SIZE, STATE_SIZE).transpose(0, 2, 1).reshape(9, -1)], axis=1)
 
 
 def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -272,7 +283,7 @@ def _exp_half(rotation: np.ndarray) -> np.ndarray:
     """exp([0, rotation / 2]) for rotation vectors (..., 3), rad: (..., 4)."""
     angle = np.sqrt(np.vecdot(rotation, rotation))
     half = 0.5 * angle
-    if np.minimum.reduce(angle, axis=None) < 1e-9:
+    if np.count_nonzero(angle < 1e-9):  # count_nonzero: the cheapest any/all test
         small = angle < 1e-9
         scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     else:
@@ -323,6 +334,15 @@ class _Views:
         self.quaternions = part[:, 3:11].reshape(-1, 2, 4)  # [q_E_S, q_I_S]
         begin = PACKED_COLUMNS["gyroscope_lowpass"]
         self.lowpasses = part[:, begin : begin + 6].reshape(-1, 2, 3)  # [gyroscope, accelerometer]
+        self.scalars = part[:, SCALARS_BEGIN:]  # (k, len(SCALAR_FIELDS))
+
+
+class _ScalarRows:
+    """The SCALAR_FIELDS of a call's filters as rows of one filters-last block (contiguous)."""
+
+    def __init__(self, block: np.ndarray) -> None:
+        for name, row in zip(SCALAR_FIELDS, block):
+            setattr(self, name, row)
 
 
 class _Scratch:
@@ -338,15 +358,21 @@ class _Scratch:
         self.earth = np.zeros((k, 2, 3))  # [gravity, field] in the earth frame (ENU, magnetic north)
         self.earth[:, 0, 2] = 1.0
         self.fit_weights = np.ones((k, 2, 1, 1))
-        self.field_deviations = np.empty((k, 2))
+        self.field = np.empty((2, k))  # the measured field's [dip, strength]
+        self.field_deviations = np.empty((2, k))
         self.basis = np.zeros((k, 2, STATE_SIZE))  # [q, e_z * q] (after the rates), the directions of R's quaternion block
         self.coefficients = np.empty((k, 2))
         self.noise_diagonal = np.empty((k, STATE_SIZE))  # R's diagonal terms: gyroscope, 1/4 inclination
         self.predicted = np.empty((k, STATE_SIZE, STATE_SIZE))  # P-
         self.noisy = np.empty((k, STATE_SIZE, STATE_SIZE))  # P- + R
-        self.right_last = np.empty((STATE_SIZE, STATE_SIZE + 1, k))  # [P-, z - x-], filters last
+        # [[P- + R, .], [[P-, z - x-]^T, dummy]] (lower triangle), factorised in the update
+        self.augmented = np.zeros((k, 2 * STATE_SIZE + 1, 2 * STATE_SIZE + 1))
+        self.augmented.reshape(k, -1)[:, (2 * STATE_SIZE + 2) * STATE_SIZE :: 2 * STATE_SIZE + 2] = sm.AUGMENTED_DUMMY
+        self.factor = np.empty_like(self.augmented)  # its Cholesky factor
         self.update = np.empty((k, STATE_SIZE + 1, STATE_SIZE))
         self.measured = np.empty((k, STATE_SIZE))  # z = [gyro - bias, fitted quaternion]
+        self.scalars = np.empty((len(SCALAR_FIELDS), k))  # the step's scalars, filters last
+        self.rows = _ScalarRows(self.scalars)
 
 
 class MarinsBank:
@@ -394,7 +420,7 @@ class MarinsBank:
         if dt.shape != (k,):
             dt = np.full(k, dt)
         dt = np.fmax(dt, 0.0)  # NaN, inf and negative intervals count 0
-        if np.maximum.reduce(dt) == np.inf:
+        if np.count_nonzero(dt == np.inf):
             dt = np.where(dt < np.inf, dt, 0.0)
         # usable: finite gyro, a finite non-zero accelerometer (magnetometer: flagged valid too)
         squares = np.vecdot(inputs, inputs)  # |gyr|^2, |acc|^2, |mag|^2, NaN or inf where a component is
@@ -403,7 +429,7 @@ class MarinsBank:
         mag_usable = fine[:, 2] & np.asarray(mag_valid, dtype=bool)
         started = self._initialised[idx]
 
-        if np.logical_and.reduce(usable & started):  # the steady state: every filter tracking
+        if np.count_nonzero(usable & started) == k:  # the steady state: every filter tracking
             if k <= CHUNK:
                 return self._track(idx, part, views, scratch, inputs, dt, mag_usable)
             outputs = []
@@ -433,7 +459,7 @@ class MarinsBank:
         (the same arithmetic on rows of the same strides: the same bits)."""
         k = idx.shape[0]
         first = int(idx[0])
-        if 0 <= first <= self.n - k and np.logical_and.reduce(idx == self._slots[first : first + k]):
+        if 0 <= first <= self.n - k and np.count_nonzero(idx == self._slots[first : first + k]) == k:
             key = (first, k)
             if key not in self._ranges:
                 if len(self._ranges) > 64:
@@ -588,9 +614,11 @@ class MarinsBank:
         s = v.state
         k = dt.shape[0]
         gyr, raw_acc, mag = inputs[:, 0], inputs[:, 1], inputs[:, 2]
-        if np.logical_or.reduce(s.skipped_time):  # time of NaN samples since the last one used
-            dt = dt + s.skipped_time
-            s.skipped_time[:] = 0.0
+        t = w.rows  # the scalar fields, contiguous rows of w.scalars (put back at the end)
+        np.copyto(w.scalars, v.scalars.T)
+        if np.count_nonzero(t.skipped_time):  # time of NaN samples since the last one used
+            dt = dt + t.skipped_time
+            t.skipped_time[:] = 0.0
         dt_column = dt[:, None]
         # 1 - e^(dt c) of every first-order process at once: [rate decay, its square, acceleration
         # low-pass, rest filter, bias average]
@@ -601,7 +629,7 @@ class MarinsBank:
         lowpass = p.acceleration_lowpass_time > 0.0
         if p.gap_time > 0.0:
             gap = dt > p.gap_time
-            any_gap = np.logical_or.reduce(gap)
+            any_gap = np.count_nonzero(gap) > 0
         else:
             gap, any_gap = None, False
 
@@ -625,14 +653,14 @@ class MarinsBank:
         u[:, 0] = decay
         np.multiply(0.5 * dt_column, v.q, out=u[:, 1:5])
         u[:, 5:] = increments[:, 0]
-        transition = np.matmul(u[:, None, :], TRANSITION).reshape(k, STATE_SIZE, STATE_SIZE)
+        transitions = np.matmul(u[:, None, :], TRANSITION_AND_TRANSPOSE).reshape(k, 2, STATE_SIZE, STATE_SIZE)  # F, F^T
         product = np.matmul((quaternions[:, :, :, None] * increments[:, :, None, :]).reshape(k, pairs, 16), HAMILTON)
         np.divide(product, np.sqrt(np.vecdot(product, product))[:, :, None], out=quaternions)  # normalised
         x_predicted = s.x  # holds the prediction until the update
         rate_predicted, q_predicted = v.rate, v.q
         rate_predicted *= decay[:, None]
         # P- = F P F^T + Q  (eqs. 9-15, discretised for the measured interval dt)
-        covariance = np.matmul(np.matmul(transition, s.covariance, out=w.product), transition.transpose(0, 2, 1), out=w.predicted)
+        covariance = np.matmul(np.matmul(transitions[:, 0], s.covariance, out=w.product), transitions[:, 1], out=w.predicted)
         flat = covariance.reshape(k, STATE_SIZE * STATE_SIZE)
         rate_variance = p.rate_deviation**2 * fading[:, 1]  # discrete Gauss-Markov noise, sigma^2 (1 - e^(-2 dt/tau))
         flat[:, RATE_DIAGONAL] += rate_variance[:, None]
@@ -659,17 +687,17 @@ class MarinsBank:
         else:
             w.vectors_acc[:] = raw_acc
         w.vectors_mag[:] = mag
-        if not np.logical_and.reduce(mag_usable):
+        if np.count_nonzero(mag_usable) < mag_usable.size:
             vectors[~mag_usable, 1] = UNIT_Z  # finite, weighs nothing
         norms = np.sqrt(np.vecdot(vectors, vectors))
         acc_norm = norms[:, 0]
         body = vectors / norms[:, :, None]  # [up, field direction] in the sensor frame
         if p.estimate_magnetic_reference:
-            mag_usable = self._update_magnetic_reference(w, s, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
+            mag_usable = self._update_magnetic_reference(w, t, matrices[:, 0, 6:9], acc_norm, body[:, 1], norms[:, 1], mag_usable, dt, gap if any_gap else None, at_rest)
 
         # --- measured quaternion: fit from the prediction (eqs. 20-23; about one step while tracking) ---
         mag_weight = mag_usable * p.magnetometer_weight
-        earth = self._earth(w, s.magnetic_dip)
+        earth = self._earth(w, t.magnetic_dip)
         q_measured = self._fit(w, q_predicted, body, earth, mag_weight, p.fit_iterations, start_is_unit=True)
         if any_gap:
             # after a gap the prediction may be far off: fit as on a first sample (from the closed
@@ -694,18 +722,20 @@ class MarinsBank:
 
         # --- update, H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P- ---
         # With L L^T = S, Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y.
-        noisy = w.noisy
-        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, noisy)
-        right = w.right_last  # [P-, z - x-] filters-last (7, 8, k)
-        right[:, :STATE_SIZE] = covariance.transpose(1, 2, 0)
-        np.subtract(measured.T, x_predicted.T, out=right[:, STATE_SIZE])
-        whitened = sm.cholesky_whitened_rows(noisy, right)  # (k, 8, 7): [Y^T; y^T]
+        # All three from one Cholesky factorisation of [[S, .], [[P-, z - x-]^T, dummy]]: its lower-left
+        # block is [P-, z - x-]^T L^-T = [Y^T; y^T].
+        augmented = w.augmented
+        self._measurement_noise(w, q_predicted, acc_norm, mag_usable, covariance, augmented[:, :STATE_SIZE, :STATE_SIZE])
+        augmented[:, STATE_SIZE : 2 * STATE_SIZE, :STATE_SIZE] = covariance  # (a contiguous P- is cheaper to work on at large k)
+        np.subtract(measured, x_predicted, out=augmented[:, 2 * STATE_SIZE, :STATE_SIZE])
+        whitened = sm.augmented_cholesky_rows(augmented, STATE_SIZE, w.factor)  # (k, 8, 7): [Y^T; y^T]
         update = np.matmul(whitened, whitened[:, :STATE_SIZE].transpose(0, 2, 1), out=w.update)  # [Y^T Y; y^T Y]
         x_predicted += update[:, STATE_SIZE]
         q_predicted /= np.sqrt(np.vecdot(q_predicted, q_predicted))[:, None]
         updated = np.subtract(covariance, update[:, :STATE_SIZE], out=w.product)
-        symmetric = np.add(updated, updated.transpose(0, 2, 1), out=noisy)
+        symmetric = np.add(updated, updated.transpose(0, 2, 1), out=w.noisy)
         np.multiply(symmetric, 0.5, out=s.covariance)
+        np.copyto(v.scalars, w.scalars.T)
 
     def _measurement_noise(self, w: _Scratch, q, acc_norm, mag_usable, covariance, out):
         """covariance + R into ``out`` (k, 7, 7). R: gyroscope block, then the fitted quaternion's
@@ -714,7 +744,7 @@ class MarinsBank:
         k = q.shape[0]
         if not p.decoupled_noise:
             np.add(covariance, self._coefficients.isotropic_noise, out=out)
-            if not np.logical_and.reduce(mag_usable):
+            if np.count_nonzero(mag_usable) < mag_usable.size:
                 # no field: the fit keeps the predicted heading; say so in R, not only in z
                 heading = earth_tangent(q)[:, :, 2]  # dq = 1/2 Xi delta
                 out[:, 3:, 3:] += (0.25 * LARGE_DEVIATION**2 * (~mag_usable).astype(float))[:, None, None] * (heading[:, :, None] * heading[:, None, :])
@@ -725,11 +755,15 @@ class MarinsBank:
             excess = acc_norm - p.gravity
             if p.acceleration_tolerance > 0.0:
                 inclination = inclination * (1.0 + np.square(excess / p.acceleration_tolerance))
+            else:
+                inclination = np.full(k, inclination)
             if p.acceleration_gate > 0.0:
-                inclination = np.where(np.abs(excess) > p.acceleration_gate, LARGE_DEVIATION**2, inclination)
+                gated = np.abs(excess) > p.acceleration_gate
+                if np.count_nonzero(gated):
+                    inclination = np.where(gated, LARGE_DEVIATION**2, inclination)
         else:
             inclination = np.full(k, inclination)
-        heading = np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
+        heading = p.heading_noise**2 if np.count_nonzero(mag_usable) == k else np.where(mag_usable, p.heading_noise**2, LARGE_DEVIATION**2)
         # R_q = 1/4 Xi diag(inclination, inclination, heading) Xi^T + 1/4 inclination_noise^2 q q^T
         # (radial: tiny, the fit and the prediction are both unit), Xi = [e_x q, e_y q, e_z q].
         # {q, e_x q, e_y q, e_z q} is orthonormal for unit q, so Xi_x Xi_x^T + Xi_y Xi_y^T =
@@ -758,25 +792,29 @@ class MarinsBank:
         np.subtract(inputs[:, :2], lowpasses, out=deviations[:, :2])
         deviations[:, 2] = s.gyroscope_lowpass
         still = np.logical_and.reduce(np.vecdot(deviations, deviations) < self._coefficients.rest_limits, axis=1)
-        rest = s.rest_duration
+        rest = w.rows.rest_duration
         rest += dt
         rest *= still  # zero when moving
         at_rest = rest > p.rest_time
-        if np.logical_or.reduce(at_rest):
+        if np.count_nonzero(at_rest):
             # the mean over this rest so far, then an average over the last bias_time
             averaged = np.maximum(rest - p.rest_time, dt)
             beta = np.where(at_rest, np.maximum(dt / averaged, fading[:, 4]), 0.0)[:, None]
             s.gyroscope_bias += beta * (s.gyroscope_lowpass - s.gyroscope_bias)
         return at_rest
 
-    def _update_magnetic_reference(self, w: _Scratch, s: MarinsState, vertical_row, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap, at_rest):
+    def _update_magnetic_reference(self, w: _Scratch, s: _ScalarRows, vertical_row, acc_norm, mag_unit, mag_norm, mag_usable, dt, gap, at_rest):
         """Average the field's dip (in the predicted earth frame) and strength while undisturbed;
         reject disturbed samples; adopt a new, steady field after a while. Returns usable rows.
         After a gap the prediction says nothing about the dip: only the strength is checked."""
         p = self.params
-        # dip from the earth-frame vertical of the field: (M(q) m)_z = third row of M(q) . m
-        dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0))
-        if not np.logical_and.reduce(s.magnetic_norm == s.magnetic_norm):  # NaN until known
+        # dip from the earth-frame vertical of the field: (M(q) m)_z = third row of M(q) . m;
+        # [dip, strength] as the rows of one block, beside the reference's [dip, strength] rows
+        field = w.field
+        dip = np.arcsin(np.minimum(np.maximum(-np.vecdot(vertical_row, mag_unit), -1.0), 1.0), out=field[0])
+        field[1] = mag_norm
+        mag_norm = field[1]
+        if np.count_nonzero(s.magnetic_norm == s.magnetic_norm) < s.magnetic_norm.size:  # NaN until known
             fresh = mag_usable & np.isnan(s.magnetic_norm)  # first field of a 6-axis start
             s.magnetic_dip[:] = np.where(fresh, dip, s.magnetic_dip)
             s.magnetic_norm[:] = np.where(fresh, mag_norm, s.magnetic_norm)
@@ -784,14 +822,14 @@ class MarinsBank:
         else:
             reference_norm = s.magnetic_norm
         # disturbed: strength or dip off the reference (the dip not after a gap)
-        deviations = w.field_deviations
-        np.divide(mag_norm, reference_norm, out=deviations[:, 0])
-        deviations[:, 0] -= 1.0
-        np.subtract(dip, s.magnetic_dip, out=deviations[:, 1])
-        far = np.abs(deviations) > self._field_tolerances
+        deviations = w.field_deviations  # (2, k): strength ratio - 1, dip difference
+        np.divide(mag_norm, reference_norm, out=deviations[0])
+        deviations[0] -= 1.0
+        np.subtract(dip, s.magnetic_dip, out=deviations[1])
+        far = np.abs(deviations) > self._field_tolerances[:, None]
         if gap is not None:  # None: no gap in this call
-            far[:, 1] &= ~gap
-        far = np.logical_or.reduce(far, axis=1)
+            far[1] &= ~gap
+        far = far[0] | far[1]
         disturbed = mag_usable & far
         # learn while at rest (the rest detector runs with the gyroscope bias), else while calm
         calm = at_rest if at_rest is not None else np.abs(acc_norm - p.gravity) < 0.5
@@ -799,14 +837,13 @@ class MarinsBank:
         learn &= ~far
         if gap is not None:
             learn &= ~gap
-        if np.logical_or.reduce(learn):
+        if np.count_nonzero(learn):
             age = s.magnetic_reference_age + dt
-            alpha = np.where(learn, np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 0.0)
-            alpha = np.minimum(alpha, 1.0)
-            s.magnetic_dip[:] = np.where(learn, s.magnetic_dip + alpha * (dip - s.magnetic_dip), s.magnetic_dip)
-            s.magnetic_norm[:] = np.where(learn, s.magnetic_norm + alpha * (mag_norm - s.magnetic_norm), s.magnetic_norm)
-            s.magnetic_reference_age[:] = np.where(learn, age, s.magnetic_reference_age)
-        if not np.logical_or.reduce(disturbed):  # nothing under test: the candidate restarts with the next disturbance
+            alpha = np.minimum(np.maximum(dt / np.maximum(age, 1e-9), dt / p.magnetic_reference_time), 1.0)
+            reference = w.scalars[MAGNETIC_REFERENCE_ROWS]  # [dip, strength]
+            np.copyto(reference, reference + alpha * (field - reference), where=learn)
+            np.copyto(s.magnetic_reference_age, age, where=learn)
+        if not np.count_nonzero(disturbed):  # nothing under test: the candidate restarts with the next disturbance
             s.disturbed_duration[:] = 0.0
             return mag_usable
         # a new field: steady (close to the candidate) for magnetic_new_field_time -> the reference
