@@ -8,6 +8,7 @@ as a context manager: an unclosed session with a callback subscriber hangs the p
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import re
@@ -253,8 +254,30 @@ def subscriber(session: zenoh.Session, key: str, callback, direct: bool = True) 
     hand-over) per message. The callback must be short and must not block.
     """
     if direct:
-        return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
+        return session.declare_subscriber(key, zenoh.handlers.Callback(keep_thread_state(callback), indirect=False))
     return session.declare_subscriber(key, callback)
+
+
+_threads_with_state: set[int] = set()
+
+
+def keep_thread_state(callback):
+    """``callback`` made cheap to call from Zenoh's own threads.
+
+    Each call from a thread that Python did not start creates a Python thread state on entry
+    and destroys it on exit (PyGILState_Ensure/Release); at 12,000 messages/s that doubled a
+    subscriber's CPU here. One extra PyGILState_Ensure, never released, keeps the thread's
+    state for all its later calls (it is freed with the interpreter).
+    """
+
+    def call(*args):
+        ident = threading.get_ident()
+        if ident not in _threads_with_state:
+            _threads_with_state.add(ident)
+            ctypes.pythonapi.PyGILState_Ensure()
+        return callback(*args)
+
+    return call
 
 
 def matching_listener(publisher: zenoh.Publisher, callback):
@@ -263,5 +286,5 @@ def matching_listener(publisher: zenoh.Publisher, callback):
     Run on Zenoh's own thread (zenoh-python would start a Python thread per listener otherwise).
     """
     return publisher.declare_matching_listener(
-        zenoh.handlers.Callback(lambda status: callback(status.matching), indirect=False)
+        zenoh.handlers.Callback(keep_thread_state(lambda status: callback(status.matching)), indirect=False)
     )
