@@ -19,6 +19,7 @@ the start of a session (``run --calibrate``) or on a ``calibrate`` command from 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -38,12 +39,13 @@ from margsuit.skeleton.calibration import (
     calibrate_two_pose,
     parse_flow,
 )
-from margsuit.skeleton.posture import compute_posture
+from margsuit.skeleton.posture import ANGLE_NAMES, compute_postures
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 
 log = logging.getLogger("margsuit.pose")
 
 FLUSH_S = 0.25  # publish an incomplete pose after this long (s)
+QUEUE_LENGTH = 1 << 16  # orientations waiting for the assembly thread (Zenoh blocks its sender beyond)
 ACTIVE_S = 1.0  # a segment silent this long no longer holds poses back (s)
 CALIBRATION_WINDOW_S = 1.5  # stillness window a calibration uses (s of sensor time)
 CALIBRATION_SETTLE_S = 0.5  # skip this long after the start before a start-up calibration (s)
@@ -70,15 +72,20 @@ class _Capture:
     last_refusal: str = ""
 
 
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
 @dataclass
 class _Suit:
+    """One suit's assembly state. Rows are plain Python (tuples, lists): an orientation touches no numpy."""
+
     name: str
     publisher: zenoh.Publisher
     calibration_publisher: zenoh.Publisher
     calibration: Calibration
-    q_E_S: np.ndarray = field(default_factory=lambda: np.tile([1.0, 0.0, 0.0, 0.0], (len(SEGMENTS), 1)))
-    present: np.ndarray = field(default_factory=lambda: np.zeros(len(SEGMENTS), dtype=bool))
-    last_seen: np.ndarray = field(default_factory=lambda: np.full(len(SEGMENTS), -np.inf))
+    q_E_S: list = field(default_factory=lambda: [_IDENTITY] * len(SEGMENTS))  # latest q_E_S per segment
+    present: tuple = (False,) * len(SEGMENTS)  # segments that ever reported
+    last_seen: list = field(default_factory=lambda: [-math.inf] * len(SEGMENTS))  # monotonic s
     pending: dict[int, tuple[float, set[int]]] = field(default_factory=dict)  # t_ns -> (first seen, segments)
     last_pose_t_ns: int = -1
     seq: int = 0
@@ -86,6 +93,18 @@ class _Suit:
     first_t_ns: int | None = None
     startup_calibration: str | None = None
     active: int = 0  # segments that reported within ACTIVE_S: a tick is complete with this many
+
+
+@dataclass
+class _Frame:
+    """A completed tick, its orientations as they were then, waiting to be composed and published."""
+
+    suit: _Suit
+    t_ns: int
+    seq: int
+    q_E_S: tuple
+    present: tuple
+    calibration: Calibration
 
 
 class PoseService:
@@ -109,13 +128,22 @@ class PoseService:
         self.poses_published = 0
         self._subscribers: list[zenoh.Subscriber] = []
         self._flusher: threading.Thread | None = None
+        self._assembler: threading.Thread | None = None
+        self._routes: dict[str, tuple[str, int] | None] = {}  # orientation key -> (suit, segment index)
         self._stop = threading.Event()
         self._realtime = False  # set on entry: yield after each pose only under real-time scheduling
 
     def __enter__(self) -> "PoseService":
         self._realtime = scheduling.current() == "realtime"
-        self._subscribers.append(bus.subscriber(self.session, "margsuit/*/orientation/*", self._on_orientation))
+        # Orientations go through a channel to one assembly thread: a Python callback on Zenoh's
+        # own thread costs more per message, and a thread that drains what arrived while it was
+        # busy composes the poses of all the suits that completed meanwhile in one numpy pass.
+        orientations = self.session.declare_subscriber("margsuit/*/orientation/*", zenoh.handlers.FifoChannel(QUEUE_LENGTH))
+        self._subscribers.append(orientations)
         self._subscribers.append(self.session.declare_subscriber("margsuit/*/command", self._on_command))
+        self._assembler = threading.Thread(target=self._assemble_loop, args=(orientations.handler,), name="pose-assembly",
+                                           daemon=True)
+        self._assembler.start()
         self._flusher = threading.Thread(target=self._flush_loop, name="pose-flush", daemon=True)
         self._flusher.start()
         return self
@@ -125,7 +153,9 @@ class PoseService:
         if self._flusher is not None:
             self._flusher.join(timeout=2)
         for subscriber in self._subscribers:
-            subscriber.undeclare()
+            subscriber.undeclare()  # closes the channel: the assembly thread ends
+        if self._assembler is not None:
+            self._assembler.join(timeout=2)
         with self.lock:
             for suit in self.suits.values():
                 suit.publisher.undeclare()
@@ -146,21 +176,57 @@ class PoseService:
             self.suits[name] = suit
         return suit
 
-    def _on_orientation(self, sample: zenoh.Sample) -> None:
-        _, suit_name, _, segment = str(sample.key_expr).split("/")
-        index = INDEX.get(segment)
-        if index is None:
-            return
-        try:
-            message = messages.decode(Orientation, sample.payload.to_bytes())
-        except Exception:  # msgspec.ValidationError: not ours to crash on
-            log.warning("ignored a malformed orientation on %s", sample.key_expr)
-            return
+    def _assemble_loop(self, channel) -> None:
+        """Take in orientations as they come, in batches of whatever arrived meanwhile."""
+        while True:
+            try:
+                batch = [channel.recv()]
+            except zenoh.ZError:
+                return  # the subscriber was undeclared
+            while len(batch) < 4096:
+                sample = channel.try_recv()
+                if sample is None:
+                    break
+                batch.append(sample)
+            try:
+                emitted = self._take_batch(batch)
+            except Exception:
+                log.exception("orientations dropped on an error")
+                continue
+            if emitted and self._realtime:
+                os.sched_yield()  # let the stages that feed us run (server/worker.py)
+
+    def _route(self, key: str) -> tuple[str, int] | None:
+        route = self._routes.get(key, False)
+        if route is False:
+            _, suit_name, _, segment = key.split("/")
+            index = INDEX.get(segment)
+            route = self._routes[key] = None if index is None else (suit_name, index)
+        return route
+
+    def _take_batch(self, batch: list) -> bool:
+        """Ingest a batch of orientation samples; True when poses were published."""
+        decode = messages.decode
+        frames: list[_Frame] = []
+        now = time.monotonic()
         with self.lock:
-            suit = self._suit(suit_name)
-            emitted = self._ingest(suit, index, message)
-        if emitted and self._realtime:
-            os.sched_yield()  # let the stages that feed us run (server/worker.py)
+            for sample in batch:
+                key = str(sample.key_expr)
+                route = self._route(key)
+                if route is None:
+                    continue
+                try:
+                    message = decode(Orientation, sample.payload.to_bytes())
+                except Exception:  # msgspec.ValidationError: not ours to crash on
+                    log.warning("ignored a malformed orientation on %s", key)
+                    continue
+                suit = self.suits.get(route[0]) or self._suit(route[0])
+                frame = self._ingest(suit, route[1], message, now)
+                if frame is not None:
+                    frames.append(frame)
+            if frames:
+                self._publish(frames)
+        return bool(frames)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         suit_name = str(sample.key_expr).split("/")[1]
@@ -181,50 +247,69 @@ class PoseService:
                 suit.capture = _Capture(flow)
                 log.info("%s: calibrating (%s), hold still for %.1f s", suit_name, flow, CALIBRATION_WINDOW_S)
             elif command.action == "heading_reset":
-                suit.calibration = suit.calibration.with_heading_reset(suit.q_E_S)
+                suit.calibration = suit.calibration.with_heading_reset(np.array(suit.q_E_S))
                 self._publish_calibration(suit, "heading_reset", suit.last_pose_t_ns)
                 log.info("%s: heading reset", suit_name)
 
     # ---- assembly (under self.lock) ----
 
-    def _ingest(self, suit: _Suit, index: int, message: Orientation) -> bool:
-        """Take in one orientation; True when it completed its tick and a pose was published."""
-        now = time.monotonic()
+    def _ingest(self, suit: _Suit, index: int, message: Orientation, now: float) -> _Frame | None:
+        """Take in one orientation; the frame of its tick when it completed it."""
         suit.q_E_S[index] = message.q
-        if now - suit.last_seen[index] >= ACTIVE_S:
-            suit.last_seen[index] = now
-            suit.active = int(np.count_nonzero(now - suit.last_seen < ACTIVE_S))  # a segment (re)joined
-        suit.present[index] = True
-        suit.last_seen[index] = now
+        last_seen = suit.last_seen
+        if now - last_seen[index] >= ACTIVE_S:
+            last_seen[index] = now
+            suit.active = sum(1 for seen in last_seen if now - seen < ACTIVE_S)  # a segment (re)joined
+            if not suit.present[index]:
+                suit.present = suit.present[:index] + (True,) + suit.present[index + 1:]
+        last_seen[index] = now
+        t_ns = message.t_ns
         if suit.first_t_ns is None:
-            suit.first_t_ns = message.t_ns
-        if message.t_ns <= suit.last_pose_t_ns:
-            return False  # a late sample of a tick already shown: its orientation is kept for the next pose
-        first_seen, reported = suit.pending.setdefault(message.t_ns, (now, set()))
+            suit.first_t_ns = t_ns
+        if t_ns <= suit.last_pose_t_ns:
+            return None  # a late sample of a tick already shown: its orientation is kept for the next pose
+        pending = suit.pending.get(t_ns)
+        if pending is None:
+            pending = suit.pending[t_ns] = (now, set())
+        reported = pending[1]
         reported.add(index)
         if len(reported) >= suit.active:
-            self._emit(suit, message.t_ns)
-            return True
-        return False
+            return self._complete(suit, t_ns)
+        return None
 
-    def _emit(self, suit: _Suit, t_ns: int) -> None:
-        for pending_t in [t for t in suit.pending if t <= t_ns]:
-            del suit.pending[pending_t]
+    def _complete(self, suit: _Suit, t_ns: int) -> _Frame:
+        """Close the tick ``t_ns`` (and any older one still open): its frame, as the suit stands now."""
+        if len(suit.pending) == 1:
+            suit.pending.clear()
+        else:
+            for pending_t in [t for t in suit.pending if t <= t_ns]:
+                del suit.pending[pending_t]
         suit.last_pose_t_ns = t_ns
         self._calibration_step(suit, t_ns)
-        posture = compute_posture(self.body, suit.calibration, suit.q_E_S, suit.present)
-        pose = Pose(
-            t_ns=t_ns,
-            seq=suit.seq,
-            segments=list(SEGMENTS),
-            q=[tuple(row) for row in np.asarray(posture.q_E_B).tolist()],
-            positions=[tuple(row) for row in np.asarray(posture.positions).tolist()],
-            angles={name: float(value) for name, value in posture.angles.items()},
-            source_ns=time.time_ns(),
-        )
+        frame = _Frame(suit, t_ns, suit.seq, tuple(suit.q_E_S), suit.present, suit.calibration)
         suit.seq += 1
-        suit.publisher.put(messages.encode(pose))
-        self.poses_published += 1
+        return frame
+
+    def _publish(self, frames: list[_Frame]) -> None:
+        """Compose the poses of completed ticks (of any suits) in one pass and publish them in order."""
+        q_E_B, positions, angles = compute_postures(
+            self.body, [frame.calibration for frame in frames], [frame.q_E_S for frame in frames],
+            [frame.present for frame in frames],
+        )
+        segments = list(SEGMENTS)
+        encode = messages.encode
+        for frame, q_rows, position_rows, angle_row in zip(frames, q_E_B.tolist(), positions.tolist(), angles.tolist()):
+            pose = Pose(
+                t_ns=frame.t_ns,
+                seq=frame.seq,
+                segments=segments,
+                q=q_rows,
+                positions=position_rows,
+                angles=dict(zip(ANGLE_NAMES, angle_row)),
+                source_ns=time.time_ns(),
+            )
+            frame.suit.publisher.put(encode(pose))
+        self.poses_published += len(frames)
 
     def _calibration_step(self, suit: _Suit, t_ns: int) -> None:
         if suit.startup_calibration and suit.first_t_ns is not None:
@@ -236,7 +321,7 @@ class PoseService:
             return
         if capture.start_t_ns is None:
             capture.start_t_ns = t_ns
-        capture.samples.append(suit.q_E_S.copy())
+        capture.samples.append(np.array(suit.q_E_S))
         capture.times.append(t_ns)
         elapsed_s = (t_ns - capture.start_t_ns) / 1e9
         if capture.stage == "first":
@@ -329,11 +414,12 @@ class PoseService:
         while not self._stop.wait(FLUSH_S / 4):
             now = time.monotonic()
             with self.lock:
+                frames = []
                 for suit in self.suits.values():
                     # Segments silent for ACTIVE_S no longer hold poses back.
-                    suit.active = int(np.count_nonzero(now - suit.last_seen < ACTIVE_S))
+                    suit.active = sum(1 for seen in suit.last_seen if now - seen < ACTIVE_S)
                     due = [t for t, (first_seen, _) in suit.pending.items() if now - first_seen >= FLUSH_S]
                     if due:
-                        self._emit(suit, max(due))
-
-
+                        frames.append(self._complete(suit, max(due)))
+                if frames:
+                    self._publish(frames)

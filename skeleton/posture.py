@@ -16,6 +16,7 @@ For a movement in one plane they are the plane angles (a knee bent 60 deg reads 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,9 +113,14 @@ def segment_orientations(calibration: Calibration, q_E_S: np.ndarray, present: n
 
     Without a pelvis the root takes the torso's orientation, else the identity.
     """
+    return _segment_orientations(calibration.composition, q_E_S, present)
+
+
+def _segment_orientations(composition: np.ndarray, q_E_S: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """segment_orientations with the calibration's composition (15, 4, 4) or one per frame (..., 15, 4, 4)."""
     q_E_S = np.asarray(q_E_S, dtype=float)
     present = np.asarray(present, dtype=bool)
-    q_E_B = np.einsum("...nij,...nj->...ni", calibration.composition, q_E_S)
+    q_E_B = np.einsum("...nij,...nj->...ni", composition, q_E_S)
     missing = ~np.broadcast_to(present, q_E_B.shape[:-1])
     if missing.ndim == 1 and np.any(missing):
         # One frame: walk the missing segments in SEGMENTS order (parents come first).
@@ -188,18 +194,26 @@ def compute_posture(
 
 
 def compute_postures(
-    body: BodyModel, calibration: Calibration, q_E_S: np.ndarray, present: np.ndarray
+    body: BodyModel,
+    calibration: Calibration | Sequence[Calibration],
+    q_E_S: np.ndarray,
+    present: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``compute_posture`` (standing root, no foot contact) for T frames in one pass.
 
     q_E_S (T, 15, 4) and present (T, 15) give q_E_B (T, 15, 4), positions (T, 15, 3) in m and
     the joint angles (T, 12) in degrees, columns in ANGLE_NAMES order; frame t equals
-    ``compute_posture(body, calibration, q_E_S[t], present[t])``.
+    ``compute_posture(body, calibration, q_E_S[t], present[t])``. ``calibration`` may also be
+    one per frame (the frames of several suits), frame t then using ``calibration[t]``.
     """
     q_E_S = np.asarray(q_E_S, dtype=float)
     present = np.asarray(present, dtype=bool)
+    if isinstance(calibration, Calibration):
+        composition = calibration.composition
+    else:
+        composition = np.stack([each.composition for each in calibration])
     q_E_S = np.where(present[..., None], q_E_S, quaternion.IDENTITY)
-    q_E_B = segment_orientations(calibration, q_E_S, present)
+    q_E_B = _segment_orientations(composition, q_E_S, present)
     q_E_B /= np.linalg.norm(q_E_B, axis=-1, keepdims=True)
     R_E_B = quaternion.to_matrix_unit(q_E_B)
     positions = forward_kinematics_matrices(body, R_E_B, body.reference_root)
