@@ -46,6 +46,7 @@ class Probe:
     orientation_seqs: dict[str, list[int]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
     start_ns: int = 0  # samples before this sensor time are warm-up
+    startup_s: float = 0.0  # from starting the stages to the source's first samples
 
 
 def _measure(config: RunConfig, duration_s: float, samples: bool = False) -> Probe:
@@ -57,12 +58,12 @@ def _measure(config: RunConfig, duration_s: float, samples: bool = False) -> Pro
     endpoint = bus.free_tcp_endpoint()
     probe = Probe()
     with bus.open_session(listen=[endpoint]) as session:
+        received: list[tuple[str, bytes]] = []  # orientations, decoded after the run (keeps the bench's load light)
+        collecting = False
+
         def on_orientation(sample):
-            key = str(sample.key_expr)
-            message = messages.decode(Orientation, sample.payload.to_bytes())
-            if message.t_ns >= probe.start_ns:
-                with probe.lock:
-                    probe.orientation_seqs.setdefault(key, []).append(message.seq)
+            if collecting:
+                received.append((str(sample.key_expr), sample.payload.to_bytes()))
 
         def on_imu(sample):
             now = time.time_ns()
@@ -94,14 +95,23 @@ def _measure(config: RunConfig, duration_s: float, samples: bool = False) -> Pro
         try:
             probe.start_ns = time.time_ns() + int(1e18)  # ignore everything until warm-up ends
             pipeline.start()
+            started = time.monotonic()
+            # Warm-up counts from the first samples: starting the stages takes seconds on a busy machine.
+            pipeline.processes["source"].ready.wait(30.0)
+            probe.startup_s = time.monotonic() - started
             time.sleep(WARMUP_S)
             probe.start_ns = time.time_ns() + int(0.5e9)
+            collecting = True
             time.sleep(duration_s)
             end_ns = time.time_ns()
         finally:
             pipeline.stop()
             for subscriber in subscribers:
                 subscriber.undeclare()
+    for key, payload in received:
+        message = messages.decode(Orientation, payload)
+        if message.t_ns >= probe.start_ns:
+            probe.orientation_seqs.setdefault(key, []).append(message.seq)
     probe.end_ns = end_ns  # type: ignore[attr-defined]
     return probe
 
@@ -211,6 +221,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="estimator workers (default 2)")
     parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
                         help="stage scheduling of the capacity runs (default auto, as `margsuit run`)")
+    parser.add_argument("--only", choices=("latency", "capacity"), help="run only this part (default both)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -222,6 +233,8 @@ def main(args: argparse.Namespace) -> int:
     policies = ["normal", "realtime"] if default == "realtime" else ["normal"]
     print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run; "
           f"bench subscriber at {probe} scheduling")
+    if args.only == "capacity":
+        return _capacity(args)
     baseline = _bus_baseline()
     b50, b99, bmax = _percentiles(baseline)
     print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
@@ -249,6 +262,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"  {'':8s}         pose stamp p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples,"
               f" {lost_ticks} poses")
 
+    if args.only == "latency":
+        return 0
+    return _capacity(args)
+
+
+def _capacity(args: argparse.Namespace) -> int:
     capacity = 0
     print(f"capacity, 15 sensors x 100 Hz per suit, --priority {args.priority} (auto: real time up to "
           f"{scheduling.LIGHT_LOAD:g} samples/s, normal above):")
