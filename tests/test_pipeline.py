@@ -315,3 +315,81 @@ def test_stages_do_not_outlive_a_killed_parent(endpoint):
             break
         time.sleep(0.2)
     assert not alive, f"stages still running after the parent died: {alive}"
+
+
+def test_the_pose_service_composes_every_tick_of_several_suits_as_each_alone(endpoint):
+    """Three suits' orientations in bursts, as the workers publish them: every tick of every suit gives
+    one pose, in order, equal (bitwise, through the JSON wire) to compute_posture of that tick with the
+    suit's own sensors and calibration (suit2 resets its heading half way); a suit without a head sensor
+    completes its ticks with the 14 it has."""
+    import numpy as np
+
+    from margsuit.estimator import quaternion
+    from margsuit.server.messages import Pose
+    from margsuit.server.pose_service import PoseService
+    from margsuit.skeleton.body import BodyModel
+    from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture
+
+    rng = np.random.default_rng(5)
+    body = BodyModel.from_height(1.7)
+    calibration = Calibration(quaternion.normalize(rng.normal(size=(15, 4))), quaternion.normalize(rng.normal(size=(15, 4))),
+                              np.ones(15, dtype=bool), "npose")
+    suits = {"suit0": list(range(15)), "suit1": [i for i in range(15) if SEGMENTS[i] != "head"], "suit2": list(range(15))}
+    ticks = 40
+    q = {suit: quaternion.normalize(rng.normal(size=(ticks, 15, 4))) for suit in suits}
+    poses: dict[str, list] = defaultdict(list)
+    lock = threading.Lock()
+    reset = threading.Event()
+
+    def wait_until(condition, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not condition() and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def on_pose(sample):
+        suit = str(sample.key_expr).split("/")[1]
+        with lock:
+            poses[suit].append(messages.decode(Pose, sample.payload.to_bytes()))
+
+    with bus.open_session(listen=[endpoint]) as session, PoseService(session, body, calibration):
+        listener = session.declare_subscriber("margsuit/*/pose", on_pose)
+        publishers = {(suit, i): bus.publisher(session, bus.orientation_key(suit, SEGMENTS[i])) for suit, segs in suits.items() for i in segs}
+        time.sleep(0.5)
+        for tick in range(ticks):
+            t_ns = 1_000_000_000 + tick * 10_000_000
+            for suit, segments in suits.items():
+                for i in segments:
+                    message = Orientation(t_ns=t_ns, seq=tick, q=tuple(q[suit][tick, i].tolist()), rate=(0.0, 0.0, 0.0), cov_trace=0.1)
+                    publishers[(suit, i)].put(messages.encode(message))
+            if tick % 10 == 9:
+                time.sleep(0.02)  # some ticks arrive in bursts, some one by one
+            if tick == ticks // 2 - 1:
+                # suit2 turns its avatar (a calibration of its own) before the second half.
+                wait_until(lambda: len(poses["suit2"]) == ticks // 2)
+                command = bus.publisher(session, bus.command_key("suit2"))
+                records = session.declare_subscriber(bus.calibration_key("suit2"), lambda sample: reset.set())
+                time.sleep(0.2)
+                command.put(messages.encode(messages.Command(t_ns=0, seq=0, action="heading_reset")))
+                assert reset.wait(5)
+                records.undeclare()
+                command.undeclare()
+        wait_until(lambda: all(len(poses[s]) >= ticks for s in suits))
+        listener.undeclare()
+        for publisher in publishers.values():
+            publisher.undeclare()
+    for suit, segments in suits.items():
+        got = poses[suit]
+        # The very first tick is published with the first sensor that reports (no sensor is known yet).
+        assert [p.t_ns for p in got] == [1_000_000_000 + tick * 10_000_000 for tick in range(ticks)], suit
+        assert [p.seq for p in got] == list(range(ticks))
+        present = np.zeros(15, dtype=bool)
+        present[segments] = True
+        for tick in range(1, ticks):
+            own = calibration
+            if suit == "suit2" and tick >= ticks // 2:
+                own = calibration.with_heading_reset(q[suit][ticks // 2 - 1])
+            want = compute_posture(body, own, q[suit][tick], present)
+            assert np.array_equal(np.array(got[tick].q), want.q_E_B), (suit, tick)
+            assert np.array_equal(np.array(got[tick].positions), want.positions)
+            assert [got[tick].angles[name] for name in ANGLE_NAMES] == [want.angles[name] for name in ANGLE_NAMES]
+            assert got[tick].segments == list(SEGMENTS)

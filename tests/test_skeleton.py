@@ -12,7 +12,7 @@ from margsuit.estimator import quaternion
 from margsuit.skeleton.body import PROPORTIONS, BodyModel
 from margsuit.skeleton.calibration import Calibration, about_z
 from margsuit.skeleton.kinematics import forward_kinematics, forward_kinematics_matrices, segment_ends
-from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, joint_angles, segment_orientations
+from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures, joint_angles, segment_orientations
 from margsuit.skeleton.segments import INDEX, PARENT, SEGMENTS
 
 X = np.array([1.0, 0.0, 0.0])
@@ -283,3 +283,28 @@ def test_batched_segment_orientations_equal_one_frame_at_a_time():
         single = segment_orientations(calibration, q_E_S[frame], present[frame])
         np.testing.assert_allclose(batched[frame], single, atol=1e-12)
     np.testing.assert_allclose(batched[0, 0], quaternion.IDENTITY)
+
+
+def test_postures_of_several_suits_in_one_pass_equal_each_frame_alone():
+    """compute_postures with one calibration per frame (the pose service composes every suit whose tick
+    completed in one batch) gives, bitwise, compute_posture of each frame with its own calibration."""
+    rng = np.random.default_rng(12)
+    body = BodyModel.from_height(1.81)
+    q_E_S = quaternion.normalize(rng.normal(size=(9, 15, 4)))
+    present = rng.random((9, 15)) > 0.2
+    present[0] = True
+    present[4, INDEX["pelvis"]] = False
+    calibrations = [
+        Calibration(quaternion.normalize(rng.normal(size=(15, 4))), quaternion.normalize(rng.normal(size=(15, 4))),
+                    np.ones(15, dtype=bool), "npose")
+        for _ in range(3)
+    ]
+    per_frame = [calibrations[frame % 3] for frame in range(9)]
+    q_E_B, positions, angles = compute_postures(body, per_frame, q_E_S, present)
+    for frame in range(9):
+        one = compute_posture(body, per_frame[frame], q_E_S[frame], present[frame])
+        assert np.array_equal(one.q_E_B, q_E_B[frame]) and np.array_equal(one.positions, positions[frame])
+        assert np.array_equal([one.angles[name] for name in ANGLE_NAMES], angles[frame])
+    # Each frame's own calibration counts: the same orientations under another calibration differ.
+    other = compute_posture(body, calibrations[1], q_E_S[0], present[0])
+    assert not np.allclose(other.q_E_B, q_E_B[0])
