@@ -9,9 +9,12 @@ its Zenoh session. The kernel keeps 5 % of every second for other tasks
 
 Measured (`margsuit bench`, 2 cores): at one suit at 200 Hz real-time stages cut the p99 from
 38-63 ms to 13-34 ms on a quiet machine and from 78 ms to 23-43 ms beside other jobs; but a
-pipeline near saturation (8 suits) lost hundreds of poses under SCHED_RR (a busy stage keeps
-its core for whole round-robin slices), against none or a few at normal priority. So ``auto``
-asks for real time only for a light pipeline (LIGHT_LOAD samples/s or fewer).
+pipeline near saturation lost hundreds of poses under SCHED_RR (a busy stage keeps its core for
+whole round-robin slices), against none or a few at normal priority. So ``auto`` asks for real
+time only while the pipeline is well below saturation (LIGHT_LOAD samples/s or fewer). With the
+stages' per-sample costs of session 3 (8 suits: the stages use ~80 % of one core of two), real
+time held 8-14 suits with zero loss and p99 lag 8-55 ms beside other jobs (load 3-7), where normal
+priority ranged from 18 ms to seconds; 18 suits saturate even at real time.
 Tried and dropped: ranking later stages higher (zenoh's runtime threads of a higher-ranked
 stage kept the lower ones off the cores: p99 got worse) and nice levels instead of SCHED_RR.
 
@@ -27,7 +30,7 @@ from margsuit.errors import UserError
 
 POLICIES = ("auto", "realtime", "normal")
 RT_PRIORITY = 10  # of 1-99: above every ordinary task, below the kernel's own real-time threads
-LIGHT_LOAD = 3000.0  # samples/s: one suit of 15 sensors at 200 Hz
+LIGHT_LOAD = 15000.0  # samples/s: 10 suits of 15 sensors at 100 Hz
 
 
 def realtime_permitted() -> bool:

@@ -91,6 +91,6 @@ def test_auto_is_real_time_for_a_light_pipeline_only():
 
 
 def test_a_run_says_which_scheduling_auto_chose(endpoint, run_cli):
-    heavy = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--suits", "3", timeout=90)
+    heavy = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--suits", "11", timeout=90)
     assert heavy.returncode == 0, heavy.stderr[-3000:]
     assert "(normal scheduling)" in heavy.stderr, heavy.stderr[-3000:]
