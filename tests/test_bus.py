@@ -58,3 +58,57 @@ def test_a_busy_listen_endpoint_is_refused(endpoint):
         with pytest.raises(UserError, match="already in use"):
             with bus.open_session(listen=[endpoint]):
                 pass
+
+
+
+_THREAD_STATE_PROBE = """
+import sys, threading
+import zenoh
+from margsuit.server import bus
+
+keep = sys.argv[1] == "keep"
+local = threading.local()
+counts = []
+done = threading.Event()
+
+def on_sample(sample):
+    local.count = getattr(local, "count", 0) + 1
+    counts.append(local.count)
+    if len(counts) == 50:
+        done.set()
+
+callback = bus.keep_thread_state(on_sample) if keep else on_sample
+endpoint = bus.free_tcp_endpoint()
+with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint]) as client:
+    subscriber = client.declare_subscriber("margsuit/@test/tick", zenoh.handlers.Callback(callback, indirect=False))
+    publisher = bus.publisher(server, "margsuit/@test/tick")
+    matched = threading.Event()
+    listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
+    assert matched.wait(5)
+    for _ in range(50):
+        publisher.put(b"x")
+    assert done.wait(5)
+    listener.undeclare()
+    subscriber.undeclare()
+    publisher.undeclare()
+print(max(counts), len(counts))
+"""
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_direct_callback_keeps_its_python_thread_state_between_messages(keep):
+    """Zenoh calls a direct callback on threads Python did not start: without keep_thread_state every
+    call gets a fresh Python thread state (a thread-local set in one call is gone in the next). Each
+    case in a fresh interpreter: Zenoh's threads are shared by every session of a process."""
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", _THREAD_STATE_PROBE, "keep" if keep else "plain"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr[-2000:]
+    most, calls = map(int, result.stdout.split())
+    assert calls == 50
+    if keep:
+        assert most > 1  # Zenoh's few receive threads each kept their state between calls
+    else:
+        assert most == 1
