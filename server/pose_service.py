@@ -178,13 +178,18 @@ class PoseService:
 
     def _assemble_loop(self, channel) -> None:
         """Take in orientations as they come, in batches of whatever arrived meanwhile."""
-        while True:
+        closed = False
+        while not closed:
             try:
                 batch = [channel.recv()]
             except zenoh.ZError:
-                return  # the subscriber was undeclared
+                return  # the subscriber was undeclared and everything it got is taken in
             while len(batch) < 4096:
-                sample = channel.try_recv()
+                try:
+                    sample = channel.try_recv()
+                except zenoh.ZError:
+                    closed = True
+                    break
                 if sample is None:
                     break
                 batch.append(sample)
