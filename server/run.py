@@ -454,6 +454,9 @@ def _check_writable(path: str, what: str = "record to") -> None:
 
 def _check_http_port(host: str, port: int) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # as the viewer's own server binds (asyncio sets SO_REUSEADDR): connections of a run that
+        # just stopped, still in TIME_WAIT, do not make the port look taken
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError as error:

@@ -13,6 +13,7 @@ from collections import Counter, defaultdict
 import pytest
 from mcap.reader import make_reader
 
+from margsuit.errors import UserError
 from margsuit.server import bus, messages
 from margsuit.server.messages import Orientation, Status
 from margsuit.skeleton.calibration import Calibration
@@ -185,6 +186,31 @@ def test_a_busy_viewer_port_is_refused(run_cli, endpoint, http_port):
         result = run_cli("run", "--duration", "1", "--port", str(http_port), "--listen", endpoint)
     assert result.returncode == 2
     assert str(http_port) in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_viewer_port_just_freed_is_taken(http_port):
+    """A run stopped while a browser was connected leaves the server's side of that connection in
+    TIME_WAIT; the next run on the same port must not call it busy (the viewer's server can bind)."""
+    import socket
+
+    from margsuit.server.run import _check_http_port
+
+    with socket.socket() as server:
+        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        server.bind(("127.0.0.1", http_port))
+        server.listen()
+        client = socket.create_connection(("127.0.0.1", http_port))
+        accepted, _ = server.accept()
+        accepted.close()  # the server closes first: its port is now in TIME_WAIT
+        client.recv(1)
+        client.close()
+    _check_http_port("127.0.0.1", http_port)  # no UserError
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", http_port))
+        listener.listen()
+        with pytest.raises(UserError, match=str(http_port)):
+            _check_http_port("127.0.0.1", http_port)
 
 
 def test_a_busy_zenoh_endpoint_is_refused(run_cli, endpoint):
