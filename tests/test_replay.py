@@ -251,7 +251,8 @@ def test_pause_play_seek_speed_and_loop_commands(paced_recording, sessions):
             send_command(commands, "loop", value=False)
             thread.join(10)
             assert not thread.is_alive()  # loop off: the replay ends at the end of the file
-            assert last_state().loop is False
+            # its last state, published as it ends, says so (delivered over the bus, so waited for)
+            wait_until(lambda: (s := last_state()) is not None and s.loop is False)
         finally:
             stop.set()
             thread.join()
