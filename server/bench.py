@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from margsuit.errors import UserError
 from margsuit.server import bus, messages, scheduling
 from margsuit.server.messages import ImuSample, Orientation, Pose
 from margsuit.server.run import Pipeline, RunConfig
@@ -224,7 +225,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", choices=("latency", "capacity"), help="run only this part (default both)")
 
 
+def _check(args: argparse.Namespace) -> None:
+    """Bad bench arguments as one line each (UserError), before anything starts."""
+    if not args.duration > 0:
+        raise UserError(f"--duration must be a positive number of seconds, got {args.duration:g}")
+    if args.workers < 1:
+        raise UserError(f"--workers must be at least 1 for the bench (it runs its own workers), got {args.workers}")
+    bad = [suits for suits in args.suits if suits < 1]
+    if bad:
+        raise UserError(f"--suits takes suit counts of at least 1, got {' '.join(map(str, bad))}")
+
+
 def main(args: argparse.Namespace) -> int:
+    _check(args)
     # The bench's own subscriber is measuring equipment: it runs at real-time priority where
     # permitted (its delays are then not counted as the pipeline's); the stages it starts
     # begin at normal scheduling and take the policy of their run.
