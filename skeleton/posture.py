@@ -72,9 +72,7 @@ class FootContact:
     """
 
     def __init__(self, body: BodyModel, start_xy: tuple[float, float] = (0.0, 0.0)) -> None:
-        heel = np.array([-(1.0 - FOOT_FORWARD_SHARE) * body.lengths["foot"], 0.0, -body.lengths["ankle_height"]])
-        toe = np.asarray(body.ends[INDEX["foot_l"]])
-        self._points_B = np.stack([toe, heel])  # (2, 3) in the foot frame
+        self._points_B = foot_points(body)
         self._root = np.array([start_xy[0], start_xy[1], body.pelvis_height])
         self._contact: int | None = None  # index of the point on the floor: foot * 2 + (0 toe, 1 heel)
         self._anchor = np.zeros(2)  # floor position (x, y) of that point, m
@@ -86,9 +84,10 @@ class FootContact:
 
     def update(self, R_E_B: np.ndarray, positions_from_root: np.ndarray) -> np.ndarray:
         """Root (3,) from this frame's rotation matrices (15, 3, 3) and joint positions relative to the root (15, 3)."""
-        # toe_l, heel_l, toe_r, heel_r relative to the root: p = p_ankle + R_foot * point_B
-        offsets = (R_E_B[_FEET, :, :] @ self._points_B.T).transpose(0, 2, 1)
-        points = (positions_from_root[_FEET, None, :] + offsets).reshape(4, 3)
+        return self.place(contact_points(self._points_B, R_E_B, positions_from_root))
+
+    def place(self, points: np.ndarray) -> np.ndarray:
+        """Root (3,) from this frame's toe_l, heel_l, toe_r, heel_r relative to the root (4, 3)."""
         lowest = int(np.argmin(points[:, 2]))
         if lowest != self._contact:
             # A new point touches down where it is now, under the root of the last frame.
@@ -97,6 +96,21 @@ class FootContact:
         self._root[:2] = self._anchor - points[lowest, :2]
         self._root[2] = -points[lowest, 2]
         return self._root.copy()
+
+
+def foot_points(body: BodyModel) -> np.ndarray:
+    """The points a foot touches the floor with, in its frame (2, 3): toe (the segment end), heel (behind the ankle)."""
+    heel = np.array([-(1.0 - FOOT_FORWARD_SHARE) * body.lengths["foot"], 0.0, -body.lengths["ankle_height"]])
+    toe = np.asarray(body.ends[INDEX["foot_l"]], dtype=float)
+    return np.stack([toe, heel])
+
+
+def contact_points(points_B: np.ndarray, R_E_B: np.ndarray, positions_from_root: np.ndarray) -> np.ndarray:
+    """toe_l, heel_l, toe_r, heel_r relative to the root (..., 4, 3): p = p_ankle + R_foot point_B,
+    from rotation matrices (..., 15, 3, 3) and joint positions relative to the root (..., 15, 3)."""
+    offsets = np.swapaxes(R_E_B[..., _FEET, :, :] @ points_B.T, -1, -2)  # (..., 2 feet, 2 points, 3)
+    points = positions_from_root[..., _FEET, None, :] + offsets
+    return points.reshape(points.shape[:-3] + (4, 3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -198,13 +212,16 @@ def compute_postures(
     calibration: Calibration | Sequence[Calibration],
     q_E_S: np.ndarray,
     present: np.ndarray,
+    foot_contacts: Sequence[FootContact] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``compute_posture`` (standing root, no foot contact) for T frames in one pass.
+    """``compute_posture`` for T frames in one pass (the standing root, or foot contact).
 
     q_E_S (T, 15, 4) and present (T, 15) give q_E_B (T, 15, 4), positions (T, 15, 3) in m and
     the joint angles (T, 12) in degrees, columns in ANGLE_NAMES order; frame t equals
     ``compute_posture(body, calibration, q_E_S[t], present[t])``. ``calibration`` may also be
     one per frame (the frames of several suits), frame t then using ``calibration[t]``.
+    ``foot_contacts``: one per frame (the same object for the frames of one suit, in time order)
+    places the roots by foot contact, frame t as ``compute_posture(..., foot_contact=foot_contacts[t])``.
     """
     q_E_S = np.asarray(q_E_S, dtype=float)
     present = np.asarray(present, dtype=bool)
@@ -216,6 +233,11 @@ def compute_postures(
     q_E_B = _segment_orientations(composition, q_E_S, present)
     q_E_B /= np.linalg.norm(q_E_B, axis=-1, keepdims=True)
     R_E_B = quaternion.to_matrix_unit(q_E_B)
-    positions = forward_kinematics_matrices(body, R_E_B, body.reference_root)
+    if foot_contacts is None:
+        positions = forward_kinematics_matrices(body, R_E_B, body.reference_root)
+    else:
+        positions = forward_kinematics_matrices(body, R_E_B, np.zeros(3))
+        points = contact_points(foot_points(body), R_E_B, positions)
+        positions += np.stack([contact.place(frame_points) for contact, frame_points in zip(foot_contacts, points)])[:, None, :]
     angles = _angles_from_matrices(R_E_B)
     return q_E_B, positions, np.stack([angles[name] for name in ANGLE_NAMES], axis=-1)

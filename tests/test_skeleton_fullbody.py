@@ -11,7 +11,9 @@ from margsuit.estimator import quaternion
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import CalibrationError, calibrate, calibrate_hinges
 from margsuit.skeleton.kinematics import forward_kinematics
-from margsuit.skeleton.posture import compute_posture, joint_angles, segment_orientations
+from margsuit.skeleton.posture import (
+    FootContact, compute_posture, compute_postures, contact_points, foot_points, joint_angles, segment_orientations,
+)
 from margsuit.skeleton.segments import INDEX
 
 DATA = pathlib.Path(__file__).parent / "data" / "fullbody_excerpt.npz"
@@ -118,3 +120,46 @@ def test_posture_runs_on_every_real_sample(recording, calibrated):
         posture = compute_posture(body, calibration, q[index], np.ones(15, dtype=bool))
         assert np.max(quaternion.angle_between(posture.q_E_B, q_E_B[index])) < 1e-6
         assert np.all(np.isfinite(posture.positions))
+
+
+@pytest.fixture(scope="module")
+def walked(recording, calibrated):
+    """Postures of the whole recording with the root placed by foot contact (one pass)."""
+    calibration, _ = calibrated
+    body = BodyModel.from_height(1.75)
+    q = recording["quat"].astype(float)
+    present = np.ones(q.shape[:2], dtype=bool)
+    contact = FootContact(body)
+    q_E_B, positions, angles = compute_postures(body, calibration, q, present, foot_contacts=[contact] * q.shape[0])
+    return body, q_E_B, positions
+
+
+def test_foot_contact_walks_the_avatar_at_a_walking_pace_and_sits_it_down(recording, walked):
+    body, q_E_B, positions = walked
+    t, root = recording["t"], positions[:, INDEX["pelvis"]]
+    standing, sitting = window(recording, 41.0, 44.0), window(recording, 60.0, 75.0)
+    # Standing still: on its feet at the body model's pelvis height, not moving.
+    assert abs(np.median(root[standing, 2]) - body.pelvis_height) < 0.05
+    assert np.ptp(root[standing, :2], axis=0).max() < 0.02
+    # Sitting: the pelvis comes down towards chair height and stays where it sat.
+    assert np.median(root[sitting, 2]) < body.pelvis_height - 0.2
+    assert np.ptp(root[sitting, :2], axis=0).max() < 0.1
+    # Walking (95 s on): the pelvis travels at a human walking pace, without jumps.
+    walking = window(recording, 95.0, t[-1])
+    steps = np.linalg.norm(np.diff(root[walking, :2], axis=0), axis=1)
+    speed = steps.sum() / (t[walking][-1] - t[walking][0])
+    assert 0.5 < speed < 2.5, speed
+    assert steps.max() < 0.25  # m in one frame of 40 ms
+    # The lowest point of the feet is on the floor in every frame.
+    points = contact_points(foot_points(body), quaternion.to_matrix_unit(q_E_B), positions)
+    np.testing.assert_allclose(points[..., 2].min(axis=-1), 0.0, atol=1e-9)
+
+
+def test_foot_contact_in_one_pass_equals_one_frame_at_a_time(recording, calibrated, walked):
+    calibration, _ = calibrated
+    body, _, positions = walked
+    q = recording["quat"].astype(float)
+    contact = FootContact(body)
+    for index in range(q.shape[0]):
+        posture = compute_posture(body, calibration, q[index], np.ones(15, dtype=bool), foot_contact=contact)
+        assert np.array_equal(posture.positions, positions[index]), index
