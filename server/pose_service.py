@@ -39,7 +39,7 @@ from margsuit.skeleton.calibration import (
     calibrate_two_pose,
     parse_flow,
 )
-from margsuit.skeleton.posture import ANGLE_NAMES, compute_postures
+from margsuit.skeleton.posture import ANGLE_NAMES, IN_PLACE_CALIBRATIONS, ROOTS, FootContact, compute_postures
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 
 log = logging.getLogger("margsuit.pose")
@@ -93,6 +93,7 @@ class _Suit:
     first_t_ns: int | None = None
     startup_calibration: str | None = None
     active: int = 0  # segments that reported within ACTIVE_S: a tick is complete with this many
+    foot_contact: FootContact | None = None  # places the root (ROOTS "feet"); None: the standing root
 
 
 @dataclass
@@ -105,6 +106,7 @@ class _Frame:
     q_E_S: tuple
     present: tuple
     calibration: Calibration
+    foot_contact: FootContact | None
 
 
 class PoseService:
@@ -117,8 +119,12 @@ class PoseService:
         calibration: Calibration | None = None,
         calibrate_at_start: str | None = None,
         calibration_path: str | None = None,
+        root: str = "feet",
     ):
+        if root not in ROOTS:
+            raise ValueError(f"root must be one of {', '.join(ROOTS)}, got {root!r}")
         self.session = session
+        self.root = root
         self.calibration_path = calibration_path
         self.body = body or BodyModel.from_height(1.75)
         self.initial_calibration = calibration or Calibration.identity()
@@ -172,6 +178,7 @@ class PoseService:
                 bus.publisher(self.session, bus.calibration_key(name)),
                 self.initial_calibration,
                 startup_calibration=self.calibrate_at_start,
+                foot_contact=self._new_foot_contact(),
             )
             self.suits[name] = suit
         return suit
@@ -291,15 +298,19 @@ class PoseService:
                 del suit.pending[pending_t]
         suit.last_pose_t_ns = t_ns
         self._calibration_step(suit, t_ns)
-        frame = _Frame(suit, t_ns, suit.seq, tuple(suit.q_E_S), suit.present, suit.calibration)
+        frame = _Frame(suit, t_ns, suit.seq, tuple(suit.q_E_S), suit.present, suit.calibration, suit.foot_contact)
         suit.seq += 1
         return frame
+
+    def _new_foot_contact(self) -> FootContact | None:
+        return FootContact(self.body) if self.root == "feet" else None
 
     def _publish(self, frames: list[_Frame]) -> None:
         """Compose the poses of completed ticks (of any suits) in one pass and publish them in order."""
         q_E_B, positions, angles = compute_postures(
             self.body, [frame.calibration for frame in frames], [frame.q_E_S for frame in frames],
             [frame.present for frame in frames],
+            foot_contacts=[frame.foot_contact for frame in frames] if self.root == "feet" else None,
         )
         segments = list(SEGMENTS)
         encode = messages.encode
@@ -411,6 +422,8 @@ class PoseService:
             log.error("%s: %s", suit.name, error)
 
     def _publish_calibration(self, suit: _Suit, method: str, t_ns: int) -> None:
+        if method not in IN_PLACE_CALIBRATIONS:
+            suit.foot_contact = self._new_foot_contact()  # the avatar starts again at the origin
         record = CalibrationRecord(t_ns=t_ns, seq=suit.seq, method=method, calibration=suit.calibration.to_dict())
         suit.calibration_publisher.put(messages.encode(record))
         self._save(suit)

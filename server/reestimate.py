@@ -80,7 +80,7 @@ class Tick:
 
     __slots__ = (
         "suit", "tag", "t_ns", "pose_seq", "index", "sample_t_ns", "seq", "q", "rate", "cov_trace", "restarted",
-        "q_E_S", "present", "calibration", "q_E_B", "positions", "angles", "inputs",
+        "q_E_S", "present", "calibration", "foot_contact", "q_E_B", "positions", "angles", "inputs",
     )  # fmt: skip
 
     def orientations(self) -> list[tuple[str, Orientation]]:
@@ -404,6 +404,7 @@ class _SuitState:
     expected: set[int] = field(default_factory=set)  # segments seen so far in this suit
     tick: _Open | None = None
     pose_seq: int = 0
+    foot_contact: Any = None  # places the root (root "feet"); None: the standing root
 
 
 Output = tuple[str, str | None, Any]  # (suit, segment or None for the pose, message)
@@ -420,9 +421,15 @@ class Reestimator:
         recorded_calibration: dict[str, Any] | None = None,
         expected_segments: dict[str, set[str]] | None = None,
         parallel: bool | None = False,
+        root: str = "feet",
     ):
         from margsuit.skeleton.body import BodyModel
         from margsuit.skeleton.calibration import Calibration
+        from margsuit.skeleton.posture import ROOTS
+
+        if root not in ROOTS:
+            raise UserError(f"root must be one of {', '.join(ROOTS)} (got {root!r})")
+        self.root = root
 
         self._calibration_type = Calibration
         self.filter_name = filter_name
@@ -474,15 +481,24 @@ class Reestimator:
                 calibration, fixed = self.calibration, True
             else:
                 calibration, fixed = self._read_calibration(self.recorded_calibration), False
-            state = self.suits[name] = _SuitState(calibration, fixed)
+            state = self.suits[name] = _SuitState(calibration, fixed, foot_contact=self._new_foot_contact())
             state.expected = set(self.expected_segments.get(name, ()))
         return state
 
     def calibration_record(self, suit: str, record: CalibrationRecord) -> None:
         """A recorded calibration comes into force (unless one was given explicitly)."""
+        from margsuit.skeleton.posture import IN_PLACE_CALIBRATIONS
+
         state = self._suit(suit)
         if not state.fixed_calibration:
             state.calibration = self._read_calibration(record.calibration, state.calibration)
+            if record.method not in IN_PLACE_CALIBRATIONS:
+                state.foot_contact = self._new_foot_contact()  # as live: the avatar starts again at the origin
+
+    def _new_foot_contact(self) -> Any:
+        from margsuit.skeleton.posture import FootContact
+
+        return FootContact(self.body) if self.root == "feet" else None
 
     def _read_calibration(self, document: dict[str, Any] | None, fallback: Any = None) -> Any:
         """A recorded calibration, or ``fallback`` (identity) when there is none or it is unreadable."""
@@ -686,6 +702,7 @@ class Reestimator:
         tick.restarted = restarted
         tick.inputs = (gyr, acc, mag, dt, mag_valid)
         tick.calibration = state.calibration
+        tick.foot_contact = state.foot_contact
         state.pose_seq += 1
         return tick
 
@@ -702,6 +719,7 @@ class Reestimator:
                 group[0].calibration,
                 np.stack([tick.q_E_S for tick in group]),
                 np.stack([tick.present for tick in group]),
+                foot_contacts=[tick.foot_contact for tick in group] if self.root == "feet" else None,
             )
             for tick, q_row, positions_row, angles_row in zip(group, q_E_B, positions, angles):
                 tick.q_E_B, tick.positions, tick.angles = q_row, positions_row, angles_row
@@ -827,9 +845,10 @@ def _route(channel: Any) -> tuple[str, int] | None:
     return None
 
 
-def reestimator_for(recording: Any, filter_name: str | None = None, calibration: Any = None, parallel: bool | None = None) -> Reestimator:
-    """A Reestimator set up from a scanned recording (body, filter and calibration metadata);
-    ``parallel`` None: the banks in a process of their own when ``can_run_in_parallel``."""
+def reestimator_for(recording: Any, filter_name: str | None = None, calibration: Any = None, parallel: bool | None = None,
+                    root: str | None = None) -> Reestimator:
+    """A Reestimator set up from a scanned recording (body, filter, root placement and calibration
+    metadata); ``parallel`` None: the banks in a process of their own when ``can_run_in_parallel``."""
     from margsuit.server.mcap_io import metadata_values
 
     metadata = {name: metadata_values(values) for name, values in recording.contents.metadata.items()}
@@ -842,7 +861,8 @@ def reestimator_for(recording: Any, filter_name: str | None = None, calibration:
         if len(parts) == 4 and parts[0] == "margsuit" and parts[2] == "imu":
             expected.setdefault(parts[1], set()).add(parts[3])
     recorded = metadata.get("calibration") or None
-    return Reestimator(str(name), body, calibration, recorded, expected, parallel)
+    root = root or str(configuration.get("root") or "feet")
+    return Reestimator(str(name), body, calibration, recorded, expected, parallel, root)
 
 
 def body_of(values: dict[str, Any] | None) -> Any:

@@ -149,6 +149,7 @@ class Replayer:
         filter_name: str | None = None,
         calibration: Any = None,
         parallel: bool | None = None,
+        root: str | None = None,
     ):
         if speed < 0:
             raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
@@ -172,7 +173,7 @@ class Replayer:
             from margsuit.server.reestimate import reestimator_for
 
             try:
-                self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel)
+                self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel, root)
             except BaseException:
                 self.recording.close()
                 raise
@@ -673,6 +674,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--reestimate", action="store_true", help="compute orientations and poses from the raw imu again")
     parser.add_argument("--filter", dest="filter_name", default=None, help="filter for --reestimate (default: the recorded one)")
+    parser.add_argument("--root", choices=("feet", "fixed"), default=None,
+                        help="for --reestimate: the avatar's root by foot contact or standing over the origin (default: as recorded, else feet)")
     parser.add_argument("--headless", action="store_true", help="no browser viewer")
     parser.add_argument("--host", default="127.0.0.1", help="viewer HTTP host (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="viewer HTTP port (default 8080)")
@@ -702,6 +705,7 @@ def main(args: argparse.Namespace) -> int:
             reestimate=args.reestimate,
             hold_at_end=not args.headless,
             filter_name=args.filter_name,
+            root=args.root,
         )
         with replayer:
             log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)

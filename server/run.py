@@ -111,6 +111,7 @@ class RunConfig:
     speed: float = 1.0  # replay source only
     loop: bool = False  # replay source only
     priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/scheduling.py)
+    root: str = "feet"  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
 
     @property
     def suit_ids(self) -> list[str]:
@@ -204,12 +205,12 @@ def worker_stage(connect, listen, filter_name, index, stop, ready) -> None:
             token.undeclare()
 
 
-def pose_stage(connect, listen, calibrate, calibration_path, body_path, height_m, stop, ready) -> None:
+def pose_stage(connect, listen, calibrate, calibration_path, body_path, height_m, root, stop, ready) -> None:
     from margsuit.server.pose_service import PoseService
 
     body, calibration = load_body_and_calibration(body_path, height_m, calibration_path)
     with bus.open_session(connect=connect, listen=listen) as session, PoseService(
-        session, body, calibration, calibrate_at_start=calibrate, calibration_path=calibration_path
+        session, body, calibration, calibrate_at_start=calibrate, calibration_path=calibration_path, root=root
     ):
         token = _announce(session, "pose", ready)
         stop.wait()
@@ -333,7 +334,7 @@ class Pipeline:
         else:
             workers = c.workers
             self._spawn("pose", pose_stage, self.stop_rest, connect=connect, listen=listen, calibrate=c.calibrate,
-                        calibration_path=c.calibration, body_path=c.body, height_m=c.height_m)
+                        calibration_path=c.calibration, body_path=c.body, height_m=c.height_m, root=c.root)
             waiting.append("pose")
         for index in range(workers):
             self._spawn(f"worker{index}", worker_stage, self.stop_rest, connect=connect, listen=listen, filter_name=c.filter_name, index=index)
@@ -414,6 +415,10 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"--duration must be positive (got {config.duration_s})")
     from margsuit.skeleton.calibration import FLOWS
 
+    from margsuit.skeleton.posture import ROOTS
+
+    if config.root not in ROOTS:
+        raise UserError(f"--root must be {' or '.join(ROOTS)} (got {config.root!r})")
     if config.calibrate is not None and config.calibrate not in FLOWS:
         raise UserError(f"--calibrate must be {', '.join(FLOWS)} or none (got {config.calibrate!r})")
     from margsuit.estimator import FILTER_NAMES
@@ -544,6 +549,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="replay source: loop")
     parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
                         help="stage scheduling: auto (real-time when the OS permits), realtime, normal (default auto)")
+    parser.add_argument("--root", default="feet", choices=("feet", "fixed"),
+                        help="the avatar's root: feet = walks by foot contact, fixed = stands over the origin (default feet)")
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -557,7 +564,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         headless=args.headless, duration_s=args.duration, host=args.host, port=args.port, connect=args.connect,
         listen=args.listen, seed=args.seed, filter_name=args.filter, calibrate=calibrate, speed=args.speed, loop=args.loop,
         calibration=args.calibration, body=args.body, height_m=args.height, mapping=args.mapping,
-        priority=args.priority,
+        priority=args.priority, root=args.root,
     )
 
 

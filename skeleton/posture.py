@@ -61,6 +61,7 @@ _HAS_ABDUCTION = _ABDUCTION_SIGN != 0
 
 
 _FEET = np.array([INDEX["foot_l"], INDEX["foot_r"]])
+ROOTS = ("feet", "fixed")  # where the root goes: by foot contact, or at the standing height over the origin
 
 
 class FootContact:
@@ -96,6 +97,11 @@ class FootContact:
         self._root[:2] = self._anchor - points[lowest, :2]
         self._root[2] = -points[lowest, 2]
         return self._root.copy()
+
+
+# Calibrations that do not come from a still pose: they turn the avatar where it stands. Any other
+# (a pose held still) puts it back at the origin of the floor.
+IN_PLACE_CALIBRATIONS = ("heading_reset", "npose+hinges")
 
 
 def foot_points(body: BodyModel) -> np.ndarray:

@@ -10,18 +10,23 @@ import threading
 import time
 from collections import Counter, defaultdict
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from margsuit.errors import UserError
+from margsuit.estimator import quaternion
 from margsuit.server import bus, messages
 from margsuit.server.messages import Orientation, Status
+from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
+from margsuit.skeleton.posture import contact_points, foot_points
 from margsuit.skeleton.segments import SEGMENTS
 
 from conftest import margsuit_command
 
 pytestmark = pytest.mark.slow
+BODY = BodyModel.from_height(1.75)  # the body model of a run without --body
 
 
 def read_mcap_counts(path):
@@ -72,6 +77,35 @@ def test_headless_run_records_every_stream_at_the_expected_rate(tmp_path, endpoi
     assert counts[("pose", None)] >= 0.85 * expected, counts[("pose", None)]
     assert pose_segments == set(SEGMENTS)
     assert counts[("status", None)] >= 2
+    # The root goes by foot contact (the default): in every pose the lowest toe or heel is on the floor.
+    q_E_B, positions = recorded_poses(path)
+    points = contact_points(foot_points(BODY), quaternion.to_matrix_unit(q_E_B), positions - positions[:, :1])
+    np.testing.assert_allclose(positions[:, 0, 2] + points[..., 2].min(axis=-1), 0.0, atol=1e-9)
+
+
+def recorded_poses(path) -> tuple[np.ndarray, np.ndarray]:
+    """q_E_B (N, 15, 4) and joint positions (N, 15, 3) of suit0's recorded poses, in SEGMENTS order."""
+    q_E_B, positions = [], []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=["margsuit/suit0/pose"]):
+            data = json.loads(message.data)
+            assert data["segments"] == list(SEGMENTS)
+            q_E_B.append(data["q"])
+            positions.append(data["positions"])
+    return np.array(q_E_B), np.array(positions)
+
+
+def test_a_fixed_root_stands_the_avatar_over_the_origin(tmp_path, endpoint, run_cli):
+    path = tmp_path / "fixed.mcap"
+    result = run_cli("run", "--headless", "--duration", "2", "--root", "fixed", "--record", str(path), "--listen", endpoint,
+                     timeout=90)
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, positions = recorded_poses(path)
+    assert len(positions) > 100
+    np.testing.assert_array_equal(positions[:, 0], np.broadcast_to(BODY.reference_root, (len(positions), 3)))
+    with open(path, "rb") as f:
+        metadata = {m.name: {k: json.loads(v) for k, v in m.metadata.items()} for m in make_reader(f).iter_metadata()}
+    assert metadata["config"]["root"] == "fixed"  # a re-estimation places the root as recorded
 
 
 def test_a_killed_worker_is_replaced_by_the_others(endpoint):
@@ -354,7 +388,7 @@ def test_the_pose_service_composes_every_tick_of_several_suits_as_each_alone(end
     from margsuit.server.messages import Pose
     from margsuit.server.pose_service import PoseService
     from margsuit.skeleton.body import BodyModel
-    from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture
+    from margsuit.skeleton.posture import ANGLE_NAMES, FootContact, compute_posture
 
     rng = np.random.default_rng(5)
     body = BodyModel.from_height(1.7)
@@ -410,11 +444,17 @@ def test_the_pose_service_composes_every_tick_of_several_suits_as_each_alone(end
         assert [p.seq for p in got] == list(range(ticks))
         present = np.zeros(15, dtype=bool)
         present[segments] = True
+        # The root goes by foot contact, one FootContact per suit, over every tick in order (the
+        # first tick with its one sensor); a heading reset turns the avatar where it stands.
+        contact = FootContact(body)
+        first = np.zeros(15, dtype=bool)
+        first[segments[0]] = True
+        compute_posture(body, calibration, q[suit][0], first, foot_contact=contact)
         for tick in range(1, ticks):
             own = calibration
             if suit == "suit2" and tick >= ticks // 2:
                 own = calibration.with_heading_reset(q[suit][ticks // 2 - 1])
-            want = compute_posture(body, own, q[suit][tick], present)
+            want = compute_posture(body, own, q[suit][tick], present, foot_contact=contact)
             assert np.array_equal(np.array(got[tick].q), want.q_E_B), (suit, tick)
             assert np.array_equal(np.array(got[tick].positions), want.positions)
             assert [got[tick].angles[name] for name in ANGLE_NAMES] == [want.angles[name] for name in ANGLE_NAMES]

@@ -17,7 +17,7 @@ from margsuit.server.reestimate import CALIBRATION, Reestimator, reestimate_batc
 from margsuit.server.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
-from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures
+from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures, contact_points, foot_points
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 from test_recording import record, simulated_messages, wait_matched, wait_until
 
@@ -547,3 +547,37 @@ def test_replay_command_line_headless(paced_recording, run_cli, tmp_path):
     assert "replay finished" in result.stderr
     missing = run_cli("replay", str(tmp_path / "nope.mcap"), "--headless")
     assert missing.returncode == 2 and "nope.mcap" in missing.stderr and "Traceback" not in missing.stderr
+
+
+def test_reestimation_places_the_root_as_recorded_unless_told(tmp_path):
+    """The recorded configuration's root (here "fixed") is the default; "feet" can be asked for."""
+    path = str(tmp_path / "fixed.mcap")
+    record(path, [(key, m) for key, m in simulated_messages(40, seed=9) if "/imu/" in key],
+           {"configuration": {"filter_name": "marins", "root": "fixed"}})
+    body = BodyModel.from_height(1.75)
+    with open_recording(path) as recording:
+        fixed = [tick for batch in reestimate_batches(recording, reestimator_for(recording)) for tick in batch]
+    with open_recording(path) as recording:
+        feet = [tick for batch in reestimate_batches(recording, reestimator_for(recording, root="feet")) for tick in batch]
+    assert len(fixed) == len(feet) == 40
+    assert all(np.array_equal(tick.positions[0], body.reference_root) for tick in fixed)
+    points = contact_points(foot_points(body), quaternion.to_matrix_unit(np.stack([t.q_E_B for t in feet])),
+                            np.stack([t.positions - t.positions[0] for t in feet]))
+    floor = np.stack([t.positions[0, 2] for t in feet]) + points[..., 2].min(axis=-1)
+    np.testing.assert_allclose(floor, 0.0, atol=1e-9)
+    with pytest.raises(UserError, match="root"):
+        Reestimator(root="floating")
+
+
+def test_a_recorded_calibration_from_a_pose_puts_the_avatar_back_at_the_origin():
+    """As live: an N-pose (a still pose) recentres the avatar; the foot contact starts again there."""
+    rng = np.random.default_rng(3)
+    events = two_suit_events(rng)
+    reestimator = Reestimator(expected_segments={"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}})
+    at = next(position for position, _, index, _ in events if index == CALIBRATION)
+    before = reestimator.feed(events[:at]) + reestimator.finish_ticks()
+    after = reestimator.feed(events[at:]) + reestimator.finish_ticks()
+    moved = [tick for tick in before if tick.suit == "suit1"][-1].positions[0, :2]
+    first = [tick for tick in after if tick.suit == "suit1"][0].positions[0, :2]
+    assert np.linalg.norm(moved) > 1e-6  # the simulated wearer's sway had moved it
+    assert np.array_equal(first, np.zeros(2))
