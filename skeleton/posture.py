@@ -74,29 +74,31 @@ class FootContact:
 
     def __init__(self, body: BodyModel, start_xy: tuple[float, float] = (0.0, 0.0)) -> None:
         self._points_B = foot_points(body)
-        self._root = np.array([start_xy[0], start_xy[1], body.pelvis_height])
+        self._root = [float(start_xy[0]), float(start_xy[1]), body.pelvis_height]  # plain floats: cheap per frame
         self._contact: int | None = None  # index of the point on the floor: foot * 2 + (0 toe, 1 heel)
-        self._anchor = np.zeros(2)  # floor position (x, y) of that point, m
+        self._anchor = (0.0, 0.0)  # floor position (x, y) of that point, m
 
     @property
     def root(self) -> np.ndarray:
         """The last root position (3,), m."""
-        return self._root.copy()
+        return np.array(self._root)
 
     def update(self, R_E_B: np.ndarray, positions_from_root: np.ndarray) -> np.ndarray:
         """Root (3,) from this frame's rotation matrices (15, 3, 3) and joint positions relative to the root (15, 3)."""
-        return self.place(contact_points(self._points_B, R_E_B, positions_from_root))
+        return np.array(self.place(contact_points(self._points_B, R_E_B, positions_from_root).tolist()))
 
-    def place(self, points: np.ndarray) -> np.ndarray:
-        """Root (3,) from this frame's toe_l, heel_l, toe_r, heel_r relative to the root (4, 3)."""
-        lowest = int(np.argmin(points[:, 2]))
+    def place(self, points: list[list[float]]) -> list[float]:
+        """Root [x, y, z] from this frame's toe_l, heel_l, toe_r, heel_r relative to the root (4 x [x, y, z])."""
+        heights = [point[2] for point in points]
+        lowest = heights.index(min(heights))
+        x, y, z = points[lowest]
+        root = self._root
         if lowest != self._contact:
             # A new point touches down where it is now, under the root of the last frame.
-            self._anchor = self._root[:2] + points[lowest, :2]
+            self._anchor = (root[0] + x, root[1] + y)
             self._contact = lowest
-        self._root[:2] = self._anchor - points[lowest, :2]
-        self._root[2] = -points[lowest, 2]
-        return self._root.copy()
+        root[0], root[1], root[2] = self._anchor[0] - x, self._anchor[1] - y, -z
+        return list(root)
 
 
 # Calibrations that do not come from a still pose: they turn the avatar where it stands. Any other
@@ -244,6 +246,6 @@ def compute_postures(
     else:
         positions = forward_kinematics_matrices(body, R_E_B, np.zeros(3))
         points = contact_points(foot_points(body), R_E_B, positions)
-        positions += np.stack([contact.place(frame_points) for contact, frame_points in zip(foot_contacts, points)])[:, None, :]
+        positions += np.array([contact.place(frame_points) for contact, frame_points in zip(foot_contacts, points.tolist())])[:, None, :]
     angles = _angles_from_matrices(R_E_B)
     return q_E_B, positions, np.stack([angles[name] for name in ANGLE_NAMES], axis=-1)
