@@ -6,6 +6,7 @@ import io
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 from conftest_browser import CHROMIUM_ARGS, Inbox, PosePublisher, two_sessions, wait_for_peer, wait_until, waving_pose
@@ -213,6 +214,51 @@ def test_replay_controls_appear_with_a_replay_state_and_send_commands(page, live
     play.click()
     key, command = wait_until(lambda: commands.find(lambda key, c: c.action == "play"), 10.0, "the play command")
     assert key == bus.control_key("command")
+
+
+def walked_pose(x_m: float, seq: int) -> messages.Pose:
+    """The reference pose moved x_m along +x over the floor (a root placed by foot contact)."""
+    pose = waving_pose(0.0, seq)
+    return msgspec.structs.replace(pose, positions=[[x + x_m, y, z] for x, y, z in pose.positions])
+
+
+def test_the_camera_follows_a_walking_avatar_unless_told_not_to(browser):
+    with two_sessions() as (viewer_session, test_session):
+        with Viewer(viewer_session, ["walker"], port=0, max_render_hz=30.0, shadows=False) as viewer:
+            wait_for_peer(viewer_session, test_session, bus.pose_key("walker"))
+            publisher = bus.publisher(test_session, bus.pose_key("walker"))
+            seq = 0
+
+            def walk_to(x_m: float, steps: int = 20) -> None:
+                nonlocal seq
+                start = viewer._suits["walker"].pose.positions[0][0]
+                for x in np.linspace(start, x_m, steps):
+                    publisher.put(messages.encode(walked_pose(float(x), seq)))
+                    seq += 1
+                    time.sleep(0.05)
+                wait_until(lambda: abs(viewer.segment_node("walker", "pelvis").position[0] - x_m) < 1e-6, what="the avatar moved")
+                time.sleep(0.5)  # a few follow periods, and the page's camera update
+
+            publisher.put(messages.encode(walked_pose(0.0, seq)))
+            wait_until(lambda: viewer.segment_node("walker", "hand_l").visible, what="the avatar")
+            page = open_page(browser, viewer)
+            try:
+                time.sleep(0.5)
+                start = np.array(page.evaluate(PROJECT, "/walker/pelvis"))
+                floor = np.array(page.evaluate(PROJECT, "/floor"))
+                walk_to(2.0)
+                # Followed: the avatar stays where it was on screen while the floor slides under it.
+                assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/walker/pelvis")) - start) < 15.0
+                assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/floor")) - floor) > 50.0
+                page.get_by_label("Follow avatars").uncheck()
+                wait_until(lambda: not viewer._follow_box.value, 5.0, "follow off on the server")
+                held = np.array(page.evaluate(PROJECT, "/walker/pelvis"))
+                walk_to(0.0)
+                # Not followed: the avatar walks across the screen.
+                assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/walker/pelvis")) - held) > 50.0
+            finally:
+                page.close()
+                publisher.undeclare()
 
 
 def test_the_render_thread_never_failed(live):

@@ -43,6 +43,8 @@ SPEEDS = ("0.25", "0.5", "1", "2", "4", "max")  # "max" = speed 0, as fast as po
 CALIBRATION_CHOICES = {"N-pose": "npose", "T-pose": "tpose", "N-pose, then T-pose": "npose+tpose"}
 PLOT_HZ = 10.0  # plot refresh, Hz
 PANEL_HZ = 2.0  # panel text refresh, Hz
+FOLLOW_HZ = 10.0  # camera follow of walking avatars, Hz
+FOLLOW_STEP_M = 0.01  # the camera moves once the avatars have moved this far
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")
 
 
@@ -152,6 +154,7 @@ class Viewer:
         self._replay_shown = False
         self._traces = _Traces(capacity=4000)
         self._countdown: threading.Thread | None = None
+        self._followed: np.ndarray | None = None  # the avatars' floor centre (x, y, 0) the cameras look over
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -276,6 +279,7 @@ class Viewer:
         next_render = time.monotonic()
         next_plot = next_render
         next_panel = next_render
+        next_follow = next_render
         while not self._stop.wait(max(0.0, next_render - time.monotonic())):
             now = time.monotonic()
             next_render = max(next_render + self.render_period_s, now)
@@ -287,6 +291,9 @@ class Viewer:
                 if now >= next_panel:
                     next_panel = now + 1.0 / PANEL_HZ
                     self._render_panel()
+                if now >= next_follow:
+                    next_follow = now + 1.0 / FOLLOW_HZ
+                    self._follow()
             except Exception:  # keep the viewer alive; a bad frame must not end it
                 self.render_errors += 1
                 log.exception("viewer render failed")
@@ -345,15 +352,20 @@ class Viewer:
     def _segment_color(self, view: _SuitView, segment: str) -> tuple[int, int, int]:
         return SILENT_COLOR if segment in view.silent else COLORS[shapes.side_of(segment)]
 
-    def _frame_camera(self, initial: bool = False, clients: bool = False) -> None:
-        """Point the camera at the avatars: for new pages, and optionally for open ones."""
+    def _centre(self) -> np.ndarray:
+        """The avatars' centre on the floor (x, y, 0), m, as drawn (suit offsets included)."""
         with self._lock:
             centres = [
                 view.offset + (np.mean(view.pose.positions, axis=0) if view.pose and view.pose.positions else 0.0)
                 for view in self._suits.values()
             ]
         centre = np.mean(centres, axis=0)
-        look_at = np.array([centre[0], centre[1], 0.5 * self.body_height])
+        return np.array([centre[0], centre[1], 0.0])
+
+    def _frame_camera(self, initial: bool = False, clients: bool = False) -> None:
+        """Point the camera at the avatars: for new pages, and optionally for open ones."""
+        self._followed = self._centre()
+        look_at = self._followed + np.array([0.0, 0.0, 0.5 * self.body_height])
         spread = SUIT_SPACING * (len(self._suits) - 1) + self.body_height
         distance = 0.8 * spread + 1.4
         position = look_at + np.array([distance, -0.45 * distance, 0.35 * distance])
@@ -367,6 +379,30 @@ class Viewer:
                     client.camera.position = position
                     client.camera.look_at = look_at
                     client.camera.up_direction = (0.0, 0.0, 1.0)
+
+    def _follow(self) -> None:
+        """Avatars that walk (root by foot contact) carry the cameras along: each camera keeps
+        its user's orbit (direction and distance) around the avatars' centre. Off: "Follow avatars"."""
+        if self._followed is None or not self._follow_box.value:
+            return
+        centre = self._centre()
+        if np.hypot(*(centre - self._followed)[:2]) < FOLLOW_STEP_M:
+            return
+        self._followed = centre
+        look_at = centre + np.array([0.0, 0.0, 0.5 * self.body_height])
+        camera = self.server.initial_camera
+        orbit = np.asarray(camera.position) - np.asarray(camera.look_at)
+        camera.position, camera.look_at = look_at + orbit, look_at
+        for client in self.server.get_clients().values():
+            try:
+                orbit = np.asarray(client.camera.position) - np.asarray(client.camera.look_at)
+            except AssertionError:  # the page has not reported its camera yet: it opens on initial_camera
+                continue
+            # Absolute, not a step: a camera the page reports late is not moved twice. (Setting
+            # the position moves viser's look-at along; the look-at is set after it.)
+            with client.atomic():
+                client.camera.position = look_at + orbit
+                client.camera.look_at = look_at
 
     # ----------------------------------------------------------------- panel
 
@@ -408,6 +444,7 @@ class Viewer:
 
         with gui.add_folder("View"):
             self._axes_box = gui.add_checkbox("Segment axes", initial_value=False)
+            self._follow_box = gui.add_checkbox("Follow avatars", initial_value=True)
             self._frame_button = gui.add_button("Frame avatars")
         self._axes_box.on_update(self._on_axes)
         self._frame_button.on_click(lambda event: self._frame_camera(initial=True, clients=True))
@@ -423,7 +460,7 @@ class Viewer:
             }
         self._suit_choice.on_update(lambda event: self._resubscribe_plots())
         self._plot_segment.on_update(lambda event: self._resubscribe_plots())
-        self.server.on_client_connect(lambda client: self._refresh_connection())
+        self.server.on_client_connect(self._on_client_connect)
         self.server.on_client_disconnect(lambda client: self._refresh_connection())
 
     def _add_plot(self, title: str, names: tuple[str, ...], visible: bool = True) -> viser.GuiUplotHandle:
@@ -447,6 +484,16 @@ class Viewer:
             f"**source** {self.source_label} · **bus** {_bus_links(self.session)} link(s) · **browsers** {clients}  \n"
             f"poses received: {poses}"
         )
+
+    def _on_client_connect(self, client: viser.ClientHandle) -> None:
+        # A new page starts on the avatars as they stand now, the camera state known from the
+        # start (a page reports its camera a moment later; the follow moves it from this one).
+        camera = self.server.initial_camera
+        with client.atomic():
+            client.camera.position = camera.position
+            client.camera.look_at = camera.look_at
+            client.camera.up_direction = camera.up
+        self._refresh_connection()
 
     def _refresh_connection(self) -> None:
         if self.server is not None and not self._stop.is_set():
