@@ -2,7 +2,9 @@
 
 The scanner walks the file record by record (opcode u8, length u64, body) and stops quietly
 at a record that does not fit in the file, so a recording that never got its summary and
-footer reads up to its last complete chunk. It remembers where every chunk starts, which
+footer reads up to its last complete chunk. A chunk that does not decompress or fails its CRC
+(a damaged disk or copy) is skipped with a warning naming it and the reading goes on after it;
+``McapFile.damaged`` lists such chunks. It remembers where every chunk starts, which
 is what replay needs to seek without an index. Topics of margsuit channels are their Zenoh
 keys; ``message_type_of_key`` maps a key to its message type (None for keys we don't record).
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import os
 import struct
 import zlib
@@ -28,6 +31,8 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 from margsuit.server import messages
 from margsuit.server.errors import UserError
+
+log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")
@@ -113,6 +118,17 @@ class MessageBlock:
         return MessageBlock(self.data, self.channel[rows], self.log_time[rows], publish_time, self.start[rows], self.end[rows])
 
 
+@dataclass(frozen=True)
+class DamagedChunk:
+    """A chunk that was skipped: where it lies, its length and the log times it claims (ns; 0 when unknown)."""
+
+    offset: int
+    length: int
+    start_time: int
+    end_time: int
+    reason: str
+
+
 @dataclass
 class Contents:
     """What a scan found: schemas, channels, metadata, chunks; complete=False for a cut file."""
@@ -142,6 +158,7 @@ class McapFile:
             raise UserError(f"{self.path} is not an MCAP file (no MCAP magic at its start)")
         self.size = os.fstat(self._file.fileno()).st_size
         self.contents = Contents()
+        self.damaged: dict[int, DamagedChunk] = {}  # offset -> a chunk skipped because it is damaged
 
     def close(self) -> None:
         self._file.close()
@@ -180,13 +197,36 @@ class McapFile:
         except (McapError, struct.error, EOFError, ValueError) as error:
             raise UserError(f"{self.path}: damaged record at byte {record_offset}: {error}") from None
 
+    def _skip_damaged(self, record_offset: int, body: bytes) -> None:
+        """Note a chunk that does not open (and warn, once per chunk): its messages are skipped."""
+        if record_offset in self.damaged:
+            return
+        start = end = 0
+        reason = "it does not decompress"
+        try:
+            chunk = _parse(Opcode.CHUNK, body)
+            start, end = chunk.message_start_time, chunk.message_end_time
+            _decompress(chunk)
+        except Exception as error:  # noqa: BLE001 - any parse, decompression or CRC failure
+            reason = str(error) or type(error).__name__
+        damage = self.damaged[record_offset] = DamagedChunk(record_offset, _RECORD_HEAD.size + len(body), start, end, reason)
+        first = self.contents.start_time
+        span = ""
+        if first is not None and first <= start <= end:
+            span = f" ({(start - first) * 1e-9:.2f} s to {(end - first) * 1e-9:.2f} s into the recording)"
+        log.warning(
+            "%s: the chunk at byte %d (%d bytes) is damaged (%s): its messages%s are skipped",
+            self.path, record_offset, damage.length, reason, span,
+        )
+
     def _records(self, offset: int, progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
-        """(offset, record) from ``offset`` on, chunks broken up; stops at a cut record."""
+        """(offset, record) from ``offset`` on, chunks broken up (damaged ones skipped); stops at a cut record."""
         for record_offset, opcode, body in self._top_level(offset, progress):
             if opcode == Opcode.CHUNK:
                 data = _open_chunk(body)
                 if data is None:
-                    return  # a chunk that does not decompress: treat as the cut
+                    self._skip_damaged(record_offset, body)
+                    continue
                 yield record_offset, data[0]
                 yield from ((record_offset, record) for record in _chunk_records(data[1]))
                 continue
@@ -270,7 +310,9 @@ class McapFile:
             if opcode == Opcode.CHUNK:
                 opened = _open_chunk(body)
                 if opened is None:
-                    break
+                    self._skip_damaged(record_offset, body)
+                    valid = record_offset + _RECORD_HEAD.size + len(body)
+                    continue
                 chunk, data = opened
                 contents.chunks.append(ChunkMark(record_offset, chunk.message_start_time, chunk.message_end_time))
                 count, chunk_first, chunk_last = _scan_chunk(data, lambda record: self._remember(record, contents))
@@ -315,7 +357,8 @@ class McapFile:
             if opcode == Opcode.CHUNK:
                 opened = _open_chunk(body)
                 if opened is None:
-                    return
+                    self._skip_damaged(record_offset, body)
+                    continue
                 batch: list[tuple[int, int, int, bytes]] = []
                 _chunk_messages(opened[1], batch.append, remember, channels)
                 if batch:
@@ -341,17 +384,18 @@ class McapFile:
         wanted = None if channels is None else np.fromiter(channels, dtype=np.int64)
         remember = lambda record: self._remember(record, self.contents)  # noqa: E731
         chunk: bytes | None = None  # a chunk record whose message indexes are being gathered
+        chunk_offset = 0
         indexes: list[bytes] = []
         for record_offset, opcode, body in self._top_level(len(MAGIC) if offset is None else offset, progress):
             if chunk is not None and opcode != Opcode.MESSAGE_INDEX:
                 block = _chunk_block(chunk, indexes, wanted, remember)
-                chunk, indexes = None, []
                 if block is None:
-                    return
-                if len(block):
+                    self._skip_damaged(chunk_offset, chunk)
+                elif len(block):
                     yield block
+                chunk, indexes = None, []
             if opcode == Opcode.CHUNK:
-                chunk = body
+                chunk, chunk_offset = body, record_offset
             elif opcode == Opcode.MESSAGE_INDEX:
                 if chunk is not None:
                     indexes.append(body)
@@ -364,7 +408,9 @@ class McapFile:
                 remember(self._parse_or_fail(opcode, body, record_offset))
         if chunk is not None:
             block = _chunk_block(chunk, indexes, wanted, remember)
-            if block is not None and len(block):
+            if block is None:
+                self._skip_damaged(chunk_offset, chunk)
+            elif len(block):
                 yield block
 
     def messages(

@@ -1,21 +1,23 @@
 """``margsuit repair FILE``: a recording cut short (kill -9, power loss) made whole again.
 
-Everything up to the last complete chunk is read (server/mcap_io.py) and written to a new,
-finished MCAP file (summary, indexes, footer), so that every MCAP tool opens it. By default
-the file is repaired in place and the original kept next to it as ``FILE.orig``.
+Everything up to the last complete chunk is read (server/mcap_io.py; a damaged chunk on the way
+is left out) and written to a new, finished MCAP file (summary, indexes, footer), so that every
+MCAP tool opens it. By default the file is repaired in place and the original kept next to it
+as ``FILE.orig`` (``FILE.orig.1``, ... when that exists: a backup is never overwritten). A file
+that cannot be written leaves the input as it was and no partial output.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from mcap.writer import CompressionType, Writer
 
 import margsuit
 from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import open_recording
+from margsuit.server.mcap_io import MAGIC, McapFile, open_recording
 
 
 @dataclass(frozen=True)
@@ -26,43 +28,89 @@ class RepairReport:
     channels: int
     was_complete: bool
     lost_bytes: int  # bytes after the last readable record
+    damaged_chunks: int = 0  # chunks skipped because they did not decompress or failed their CRC
+    damaged_bytes: int = 0
 
 
-def repair(path: str, output: str) -> RepairReport:
-    """Copy the readable part of ``path`` into a finished MCAP file ``output``."""
-    if os.path.abspath(path) == os.path.abspath(output):
+def _same_file(path: str, output: str) -> bool:
+    if os.path.realpath(path) == os.path.realpath(output):
+        return True
+    try:
+        return os.path.samefile(path, output)
+    except OSError:
+        return False
+
+
+def _remove(path: str) -> None:
+    """Remove a partial output: a regular file only (never a device such as /dev/full)."""
+    try:
+        if os.path.isfile(path) and not os.path.islink(path):
+            os.remove(path)
+    except OSError:
+        pass
+
+
+def repair(path: str, output: str, recording: McapFile | None = None) -> RepairReport:
+    """Copy the readable part of ``path`` (or of ``recording``, opened on it) into a finished MCAP
+    file ``output``, damaged chunks left out; UserError when ``output`` cannot be written, and
+    no partial ``output`` is left."""
+    if _same_file(path, output):
         raise UserError("repair needs an output file different from its input")
-    with open_recording(path) as recording:
+    with recording if recording is not None else open_recording(path) as recording:
         contents = recording.contents
         try:
             stream = open(output, "wb")  # noqa: SIM115 - closed below
         except OSError as error:
             raise UserError(f"cannot write {output}: {error.strerror or error}") from None
-        with stream:
-            writer = Writer(stream, compression=CompressionType.ZSTD)
-            writer.start(profile="", library=f"margsuit {margsuit.__version__} repair")
-            schema_ids: dict[int, int] = {}
-            channel_ids: dict[int, int] = {}
-            for name, values in contents.metadata.items():
-                writer.add_metadata(name, values)
-            count = 0
-            for message in _messages_with_channels(recording):
-                channel, schema, record = message
-                if channel.id not in channel_ids:
-                    schema_id = 0
-                    if schema is not None:
-                        if schema.id not in schema_ids:
-                            schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                        schema_id = schema_ids[schema.id]
-                    channel_ids[channel.id] = writer.register_channel(
-                        channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
-                    )
-                writer.add_message(channel_ids[channel.id], record.log_time, record.data, record.publish_time, record.sequence)
-                count += 1
-            writer.finish()
+        try:
+            with stream:
+                count, channels = _copy(recording, stream)
+        except OSError as error:
+            _remove(output)
+            raise UserError(f"cannot write {output}: {error.strerror or error} (nothing was written; {path} is unchanged)") from None
+        except BaseException:
+            _remove(output)
+            raise
+        damaged = list(recording.damaged.values())
         return RepairReport(
-            path, output, count, len(channel_ids), contents.complete, max(recording.size - contents.valid_bytes, 0)
+            path,
+            output,
+            count,
+            channels,
+            contents.complete,
+            max(recording.size - contents.valid_bytes - (len(MAGIC) if contents.complete else 0), 0),
+            len(damaged),
+            sum(chunk.length for chunk in damaged),
         )
+
+
+def _copy(recording, stream) -> tuple[int, int]:
+    """Write every readable message of ``recording`` (with its schema, channel and the metadata)
+    as a finished MCAP file to ``stream``; returns (messages, channels)."""
+    writer = Writer(stream, compression=CompressionType.ZSTD)
+    writer.start(profile="", library=f"margsuit {margsuit.__version__} repair")
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    for name, values in recording.contents.metadata.items():
+        writer.add_metadata(name, values)
+    count = 0
+    for message in _messages_with_channels(recording):
+        channel, schema, record = message
+        if channel.id not in channel_ids:
+            schema_id = 0
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                schema_id = schema_ids[schema.id]
+            channel_ids[channel.id] = writer.register_channel(
+                channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
+            )
+        writer.add_message(channel_ids[channel.id], record.log_time, record.data, record.publish_time, record.sequence)
+        count += 1
+    writer.finish()
+    stream.flush()
+    os.fsync(stream.fileno())
+    return count, len(channel_ids)
 
 
 def _messages_with_channels(recording):
@@ -88,28 +136,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="rewrite a file that is already complete")
 
 
+def _free_name(base: str) -> str:
+    """``base``, or ``base.1``, ``base.2``, ... : the first that does not exist (a backup is never overwritten)."""
+    name, n = base, 0
+    while os.path.lexists(name):
+        n += 1
+        name = f"{base}.{n}"
+    return name
+
+
+def _needs_repair(recording: McapFile) -> bool:
+    """Whether the file lacks a trustworthy summary or footer, or holds a damaged chunk (read whole)."""
+    if not recording.contents.complete:
+        return True
+    summary = recording.contents
+    walked = recording.scan(summary=False)  # opens every chunk: finds the damaged ones
+    recording.contents = summary
+    return not walked.complete or bool(recording.damaged)
+
+
 def main(args: argparse.Namespace) -> int:
     path = args.file
     if not os.path.exists(path):
         raise UserError(f"recording {path} does not exist")
-    with open_recording(path) as recording:
-        complete = recording.contents.complete
-    if complete and not args.force and args.output is None:
+    if os.path.isdir(path):
+        raise UserError(f"{path} is a folder, not a recording")
+    if args.output is not None and os.path.isdir(args.output):
+        raise UserError(f"-o {args.output} is a folder: give the name of the repaired file")
+    recording = open_recording(path)
+    try:
+        needed = _needs_repair(recording)
+    except BaseException:
+        recording.close()
+        raise
+    if not needed and not args.force and args.output is None:
+        recording.close()
         print(f"{path} is complete: nothing to repair")
         return 0
     if args.output is not None:
-        report = repair(path, args.output)
+        report = repair(path, args.output, recording)
     else:
         temporary = f"{path}.repairing"
-        report = repair(path, temporary)
-        backup = f"{path}.orig"
+        report = repair(path, temporary, recording)
+        backup = _free_name(f"{path}.orig")
         try:
             os.replace(path, backup)
+        except OSError as error:
+            _remove(temporary)
+            raise UserError(f"cannot keep the original as {backup}: {error.strerror or error} ({path} is unchanged)") from None
+        try:
             os.replace(temporary, path)
         except OSError as error:
-            raise UserError(f"cannot replace {path}: {error.strerror or error}") from None
-        report = RepairReport(path, path, report.messages, report.channels, report.was_complete, report.lost_bytes)
+            raise UserError(f"cannot move the repaired {temporary} to {path}: {error.strerror or error} (the original is {backup})") from None
+        report = replace(report, output=path)
         print(f"original kept as {backup}")
-    state = "was complete" if report.was_complete else f"was cut short ({report.lost_bytes} unreadable bytes at its end)"
+    if not report.was_complete:
+        state = f"was cut short ({report.lost_bytes} unreadable bytes at its end)"
+    elif report.lost_bytes:
+        state = f"had a damaged end ({report.lost_bytes} unreadable bytes)"
+    else:
+        state = "was complete"
+    if report.damaged_chunks:
+        state += f" and had {report.damaged_chunks} damaged chunk(s) ({report.damaged_bytes} bytes), left out: their messages are lost"
     print(f"{report.source} {state}: wrote {report.messages} messages on {report.channels} channels to {report.output}")
     return 0

@@ -1,0 +1,125 @@
+"""Recordings that went wrong, used as a user would: a damaged chunk in the middle of a file,
+repair that cannot write its output or runs twice, bad files given to run --source replay:.
+Real files, real processes (the command line), real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+
+import pytest
+from mcap.reader import make_reader
+
+from margsuit.server import bus
+from margsuit.server.mcap_io import open_recording
+from margsuit.server.replay import Replayer
+from test_recording import record, simulated_messages
+
+
+@pytest.fixture(scope="module")
+def chunked(tmp_path_factory):
+    """2.5 s of one suit recorded in real time: several chunks (one per flush)."""
+    path = str(tmp_path_factory.mktemp("faults") / "chunked.mcap")
+    record(path, [(key, m) for key, m in simulated_messages(250, seed=11) if key.split("/")[2] in ("imu", "orientation", "pose")])
+    with open_recording(path) as recording:
+        chunks = recording.contents.chunks
+        assert len(chunks) >= 4
+        # messages per chunk, by topic
+        per_chunk = [[recording.contents.channels[c].topic for c, _, _, _ in batch] for batch in recording.batches()]
+    return path, chunks, per_chunk
+
+
+def damage_chunk(path: str, offset: int, out: str) -> None:
+    """A copy of ``path`` with bytes flipped in the middle of the compressed data of the chunk at ``offset``."""
+    data = bytearray(open(path, "rb").read())
+    length = int.from_bytes(data[offset + 1 : offset + 9], "little")
+    middle = offset + 9 + length // 2
+    for i in range(middle, middle + 64):
+        data[i] ^= 0xFF
+    with open(out, "wb") as stream:
+        stream.write(bytes(data))
+
+
+def csv_rows(folder) -> int:
+    total = 0
+    for name in os.listdir(folder):
+        with open(os.path.join(folder, name), newline="") as stream:
+            total += sum(1 for _ in csv.reader(stream)) - 1
+    return total
+
+
+def test_a_damaged_chunk_is_skipped_with_a_warning_and_everything_after_it_is_read(chunked, tmp_path, run_cli, endpoint):
+    path, chunks, per_chunk = chunked
+    bad = 1  # the second chunk: there is data before and after it
+    damaged = str(tmp_path / "damaged.mcap")
+    damage_chunk(path, chunks[bad].offset, damaged)
+    orientations = [sum(1 for topic in topics if "/orientation/" in topic) for topics in per_chunk]
+    expected_rows = sum(orientations) - orientations[bad]
+    assert orientations[bad] > 0 and sum(orientations[bad + 1 :]) > 0
+
+    # Export: every row but those of the damaged chunk, and a warning naming it.
+    result = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert f"chunk at byte {chunks[bad].offset}" in result.stderr and "damaged" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert csv_rows(tmp_path / "csv" / "suit0") == expected_rows
+
+    # Replay: the messages after the damaged chunk go out too.
+    replayed = lambda topics: sum(1 for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)  # noqa: E731
+    with bus.open_session(listen=[endpoint]) as session:
+        with Replayer(session, damaged, speed=0.0) as replayer:
+            import threading
+
+            replayer.run(threading.Event())
+            assert replayer.published == sum(replayed(topics) for topics in per_chunk) - replayed(per_chunk[bad])
+            assert chunks[bad].offset in replayer.recording.damaged
+
+    # Repair: the file is complete, but not whole; repaired, every other message is kept.
+    result = run_cli("repair", damaged)
+    assert result.returncode == 0, result.stderr
+    assert "nothing to repair" not in result.stdout and "1 damaged chunk" in result.stdout
+    with open(damaged, "rb") as stream:
+        reader = make_reader(stream)
+        count = reader.get_summary().statistics.message_count
+        read = sum(1 for _ in reader.iter_messages())
+    assert count == read == sum(len(topics) for topics in per_chunk) - len(per_chunk[bad])
+    assert open(damaged + ".orig", "rb").read() != open(path, "rb").read()
+    again = run_cli("repair", damaged)
+    assert again.returncode == 0 and "nothing to repair" in again.stdout
+
+
+def test_repair_that_cannot_write_its_output_is_one_line_and_leaves_the_input_alone(chunked, tmp_path, run_cli):
+    path, _, _ = chunked
+    data = open(path, "rb").read()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    result = run_cli("repair", str(cut), "-o", "/dev/full")  # every write: No space left on device
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert "/dev/full" in result.stderr and "No space left" in result.stderr
+    assert os.path.exists("/dev/full") and not os.path.isfile("/dev/full")  # a device is never removed
+    assert cut.read_bytes() == data[: len(data) * 2 // 3]
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    result = run_cli("repair", str(cut), "-o", str(folder))
+    assert result.returncode == 2 and "folder" in result.stderr and "Traceback" not in result.stderr
+    os.symlink(cut, tmp_path / "link.mcap")
+    result = run_cli("repair", str(cut), "-o", str(tmp_path / "link.mcap"))  # the input under another name
+    assert result.returncode == 2 and "different from its input" in result.stderr
+    assert cut.read_bytes() == data[: len(data) * 2 // 3]
+
+
+def test_repair_run_again_never_overwrites_the_kept_original(chunked, tmp_path, run_cli):
+    path, _, _ = chunked
+    data = open(path, "rb").read()
+    cut = tmp_path / "cut.mcap"
+    original = data[: len(data) // 2]
+    cut.write_bytes(original)
+    assert run_cli("repair", str(cut)).returncode == 0
+    repaired = cut.read_bytes()
+    result = run_cli("repair", "--force", str(cut))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "cut.mcap.orig").read_bytes() == original
+    assert (tmp_path / "cut.mcap.orig.1").read_bytes() == repaired
+    assert re.search(r"original kept as .*cut\.mcap\.orig\.1", result.stdout)
