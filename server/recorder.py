@@ -405,6 +405,26 @@ class RecorderService:
             publisher.put(messages.encode(state))
 
 
+def finished_message(path: str) -> tuple[int, str]:
+    """The logging level and the line with which a run reports its recording at the end: a file
+    that is not whole (the recorder stopped on an error) is said to be so, with the way to recover it."""
+    from margsuit.errors import UserError
+    from margsuit.server.mcap_io import open_recording
+
+    try:
+        with open_recording(path) as recording:
+            contents = recording.contents
+    except UserError:
+        return logging.ERROR, f"nothing was recorded to {path} (see the recorder's error above)"
+    span = 0.0 if contents.start_time is None else (contents.end_time - contents.start_time) * 1e-9
+    if not contents.complete:
+        return logging.ERROR, (
+            f"recording {path} is incomplete (the recorder stopped on an error, see above): {contents.message_count} "
+            f"messages, {span:.1f} s; `margsuit repair {path}` makes it whole"
+        )
+    return logging.INFO, f"recording finished: {path} ({contents.message_count} messages, {span:.1f} s)"
+
+
 class _TimeOnly(msgspec.Struct):
     t_ns: int = 0
 

@@ -652,6 +652,14 @@ def _run_frozen(replayer: Replayer, stop: threading.Event) -> None:
     replayer.run(stop)
 
 
+def check_replayable(path: str) -> None:
+    """UserError unless ``path`` is a recording with messages to replay (``run --source replay:``
+    checks this before any stage starts)."""
+    with open_recording(path) as recording:
+        if recording.contents.message_count == 0 or recording.contents.start_time is None:
+            raise UserError(f"{path} holds no messages to replay")
+
+
 def suits_of(path: str) -> list[str]:
     """The suits a recording holds (from its channel topics)."""
     with open_recording(path) as recording:

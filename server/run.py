@@ -403,7 +403,9 @@ def validate(config: RunConfig) -> None:
 
         parse_mapping(config.mapping)
     if spec.kind == "replay":
-        _check_readable(spec.path)
+        from margsuit.server.replay import check_replayable
+
+        check_replayable(spec.path)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
     if config.workers < 0:
@@ -445,6 +447,8 @@ def _check_readable(path: str) -> None:
 
 
 def _check_writable(path: str, what: str = "record to") -> None:
+    if os.path.isdir(path):
+        raise UserError(f"cannot {what} {path}: it is a folder; give a file name")
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise UserError(f"cannot {what} {path}: folder {directory} does not exist")
@@ -511,7 +515,9 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                     viewer.__exit__(None, None, None)
                 signal.signal(signal.SIGTERM, previous_term)
     if config.record:
-        log.info("recording finished: %s", config.record)
+        from margsuit.server.recorder import finished_message
+
+        log.log(*finished_message(config.record))
     return 0
 
 

@@ -123,3 +123,47 @@ def test_repair_run_again_never_overwrites_the_kept_original(chunked, tmp_path, 
     assert (tmp_path / "cut.mcap.orig").read_bytes() == original
     assert (tmp_path / "cut.mcap.orig.1").read_bytes() == repaired
     assert re.search(r"original kept as .*cut\.mcap\.orig\.1", result.stdout)
+
+
+def test_run_with_a_replay_source_that_is_no_recording_is_one_line_and_exit_2(tmp_path, run_cli, endpoint):
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a recording")
+    for path, message in ((empty, "not an MCAP file"), (text, "not an MCAP file"), (tmp_path / "missing.mcap", "missing.mcap")):
+        result = run_cli("run", "--headless", "--duration", "2", "--listen", endpoint, "--source", f"replay:{path}")
+        assert result.returncode == 2, result.stderr
+        assert message in result.stderr and "Traceback" not in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_run_recording_into_a_folder_is_refused_before_it_starts(tmp_path, run_cli, endpoint):
+    result = run_cli("run", "--headless", "--duration", "2", "--listen", endpoint, "--record", str(tmp_path))
+    assert result.returncode == 2, result.stderr
+    assert "is a folder" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_recording_that_hits_the_file_size_limit_stops_with_one_error_and_the_run_goes_on(tmp_path, run_cli, endpoint):
+    """RLIMIT_FSIZE makes the disk 'full' for the run's processes only (writes fail with EFBIG)."""
+    import resource
+
+    path = tmp_path / "limited.mcap"
+    limit = 400_000  # bytes: a second or so of one suit
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    result = run_cli("run", "--headless", "--duration", "4", "--listen", endpoint, "--record", str(path), preexec_fn=limited)
+    assert result.returncode == 0, result.stderr
+    errors = [line for line in result.stderr.splitlines() if " ERROR " in line]
+    assert len(errors) == 2, result.stderr
+    assert f"recording to {path} stopped: File too large" in errors[0]
+    assert "incomplete" in errors[1] and f"margsuit repair {path}" in errors[1]
+    assert "recording finished" not in result.stderr and "Traceback" not in result.stderr
+    # The session went on after the recorder's error: the run stopped at its duration, no stage died.
+    assert "stage stopped" not in result.stderr and result.stderr.index(errors[0]) < result.stderr.index("INFO margsuit.run: stopping")
+    assert os.path.getsize(path) <= limit
+    repaired = run_cli("repair", str(path))
+    assert repaired.returncode == 0, repaired.stderr
+    with open(path, "rb") as stream:
+        assert make_reader(stream).get_summary().statistics.message_count > 1000
