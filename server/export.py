@@ -4,7 +4,9 @@ CSV (DESIGN.md): ``PATH/<suit>/<segment>.csv`` with ``time_s,qw,qx,qy,qz``, q_E_
 orientation stream, time_s the sensor time since the session's first sample (the earliest
 imu, orientation or truth sample of the recording; a first pass over the message headers
 finds it). BVH: one file per suit from the pose stream (skeleton/bvh.py), ``PATH/<suit>.bvh``,
-or PATH itself when it ends in ``.bvh`` and the recording holds one suit.
+or PATH itself when it ends in ``.bvh`` and the recording holds one suit. Files are written under
+temporary names and renamed into place at the end: an export that fails or is interrupted
+(Ctrl-C: exit 130) leaves no partial file.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -59,9 +62,62 @@ class Progress:
 
         return report
 
-    def close(self) -> None:
-        self._complete_pass()
+    def close(self, complete: bool = True) -> None:
+        """``complete=False`` (an error or Ctrl-C): the bar stays where the work stopped."""
+        if complete:
+            self._complete_pass()
         self._bar.close()
+
+
+class Outputs:
+    """Files written under temporary names (``NAME.partial``) and renamed into place together at
+    the end: an export that fails or is interrupted leaves no partial file and the files it would
+    have replaced untouched."""
+
+    SUFFIX = ".partial"
+
+    def __init__(self) -> None:
+        self._pending: list[tuple[Path, Path]] = []  # (partial, final)
+        self._open: list[Any] = []
+
+    def partial(self, final: Path) -> Path:
+        partial = final.with_name(final.name + self.SUFFIX)
+        self._pending.append((partial, final))
+        return partial
+
+    def open_text(self, final: Path) -> Any:
+        file = open(self.partial(final), "w", newline="")  # noqa: SIM115 - closed in close_files()
+        self._open.append(file)
+        return file
+
+    def close_files(self) -> None:
+        files, self._open = self._open, []
+        error = None
+        for file in files:
+            try:
+                file.close()
+            except OSError as failed:
+                error = error or failed
+        if error is not None:
+            raise error
+
+    def commit(self) -> None:
+        self.close_files()
+        for partial, final in self._pending:
+            os.replace(partial, final)
+        self._pending = []
+
+    def discard(self) -> None:
+        try:
+            self.close_files()
+        except OSError:
+            pass
+        for partial, _ in self._pending:
+            try:
+                os.remove(partial)
+            except OSError:
+                pass
+        self._pending = []
 
 
 def _sensor_topic(topic: str, stream: str | None = None) -> tuple[str, str, str] | None:
@@ -82,18 +138,19 @@ def session_start_ns(recording: McapFile, progress: Callable[[int], None] | None
 
 
 def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> dict[tuple[str, str], int]:
-    """Write PATH/<suit>/<segment>.csv; returns the row count of each (suit, segment)."""
-    with open_recording(path) as recording:
-        bar = Progress(recording.size, 2, "export csv", show_progress)
-        try:
-            start = session_start_ns(recording, bar.pass_callback())
-            if start is None:
-                raise UserError(f"{path} holds no sensor samples to export")
-            writers: dict[tuple[str, str], Any] = {}
-            files: list[Any] = []
-            counts: dict[tuple[str, str], int] = {}
-            decode = msgspec.json.Decoder(messages.Orientation).decode
+    """Write PATH/<suit>/<segment>.csv; returns the row count of each (suit, segment). All files
+    or none: on an error or Ctrl-C no partial file is left."""
+    outputs = Outputs()
+    try:
+        with open_recording(path) as recording:
+            bar = Progress(recording.size, 2, "export csv", show_progress)
             try:
+                start = session_start_ns(recording, bar.pass_callback())
+                if start is None:
+                    raise UserError(f"{path} holds no sensor samples to export")
+                writers: dict[tuple[str, str], Any] = {}
+                counts: dict[tuple[str, str], int] = {}
+                decode = msgspec.json.Decoder(messages.Orientation).decode
                 for message in recording.messages(
                     topics=lambda topic: _sensor_topic(topic, "orientation") is not None, progress=bar.pass_callback()
                 ):
@@ -102,29 +159,32 @@ def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> di
                     suit, _, segment = _sensor_topic(message.topic)
                     writer = writers.get((suit, segment))
                     if writer is None:
-                        writer = writers[(suit, segment)] = _open_csv(out_dir, suit, segment, files)
+                        writer = writers[(suit, segment)] = _open_csv(Path(out_dir) / suit / f"{segment}.csv", outputs)
                         counts[(suit, segment)] = 0
                     orientation = decode(message.data)
                     writer.writerow(((orientation.t_ns - start) / 1e9, *orientation.q))
                     counts[(suit, segment)] += 1
-            finally:
-                for file in files:
-                    file.close()
-        finally:
+                if counts:
+                    outputs.commit()
+            except BaseException:
+                bar.close(complete=False)
+                raise
             bar.close()
+    except OSError as error:
+        raise UserError(f"cannot write the CSV files under {out_dir}: {error.strerror or error} (none was written)") from None
+    finally:
+        outputs.discard()
     if not counts:
         raise UserError(f"{path} has no orientation stream to export (replay it with --reestimate and record that)")
     return counts
 
 
-def _open_csv(out_dir: str, suit: str, segment: str, files: list[Any]) -> Any:
-    folder = Path(out_dir) / suit
+def _open_csv(target: Path, outputs: Outputs) -> Any:
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        file = open(folder / f"{segment}.csv", "w", newline="")  # noqa: SIM115 - closed by the caller
+        target.parent.mkdir(parents=True, exist_ok=True)
+        file = outputs.open_text(target)
     except OSError as error:
-        raise UserError(f"cannot write {folder / (segment + '.csv')}: {error.strerror or error}") from None
-    files.append(file)
+        raise UserError(f"cannot write {target}: {error.strerror or error}") from None
     writer = csv.writer(file)
     writer.writerow(CSV_HEADER)
     return writer
@@ -182,23 +242,37 @@ def export_bvh(path: str, out: str, show_progress: bool | None = None) -> dict[s
         try:
             start = session_start_ns(recording, bar.pass_callback())
             poses = read_poses(recording, bar.pass_callback())
-        finally:
-            bar.close()
+        except BaseException:
+            bar.close(complete=False)
+            raise
+        bar.close()
         body = body_of(metadata_values(recording.contents.metadata.get("body", {})) or None)
     if not poses:
         raise UserError(f"{path} has no pose stream to export (replay it with --reestimate and record that)")
     targets = bvh_paths(out, sorted(poses))
-    for suit, (times_ns, q_E_B, roots) in poses.items():
-        origin = start if start is not None else int(times_ns[0])
-        order = np.argsort(times_ns, kind="stable")
-        times_s = (times_ns[order] - origin) * 1e-9
-        keep = np.concatenate([[True], np.diff(times_s) > 0])  # one frame per sensor time
-        target = targets[suit]
+    outputs = Outputs()  # every suit's file or none
+    try:
+        for suit, (times_ns, q_E_B, roots) in poses.items():
+            origin = start if start is not None else int(times_ns[0])
+            order = np.argsort(times_ns, kind="stable")
+            times_s = (times_ns[order] - origin) * 1e-9
+            keep = np.concatenate([[True], np.diff(times_s) > 0])  # one frame per sensor time
+            target = targets[suit]
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise UserError(f"cannot create {target.parent}: {error.strerror or error}") from None
+            partial = outputs.partial(target)
+            try:
+                write_bvh(partial, body, times_s[keep], q_E_B[order][keep], roots[order][keep])
+            except UserError as error:
+                raise UserError(str(error).replace(str(partial), str(target))) from None
         try:
-            target.parent.mkdir(parents=True, exist_ok=True)
+            outputs.commit()
         except OSError as error:
-            raise UserError(f"cannot create {target.parent}: {error.strerror or error}") from None
-        write_bvh(target, body, times_s[keep], q_E_B[order][keep], roots[order][keep])
+            raise UserError(f"cannot write {out}: {error.strerror or error}") from None
+    finally:
+        outputs.discard()
     return targets
 
 
@@ -215,13 +289,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if not os.path.exists(args.file):
         raise UserError(f"recording {args.file} does not exist")
+    if os.path.isdir(args.file):
+        raise UserError(f"{args.file} is a folder, not a recording")
+    out = args.output
+    if os.path.exists(out) and not os.path.isdir(out) and not (args.format == "bvh" and out.lower().endswith(".bvh")):
+        hint = "a folder" if args.format == "csv" else "a folder or a file name ending in .bvh"
+        raise UserError(f"-o {out} is an existing file: give {hint}")
     show = False if args.no_progress else None
-    if args.format == "csv":
-        counts = export_csv(args.file, args.output, show)
-        suits = sorted({suit for suit, _ in counts})
-        print(f"wrote {len(counts)} CSV files ({sum(counts.values())} rows) for {', '.join(suits)} under {args.output}")
-    else:
-        targets = export_bvh(args.file, args.output, show)
-        for suit, target in sorted(targets.items()):
-            print(f"wrote {target} ({suit})")
+    try:
+        if args.format == "csv":
+            counts = export_csv(args.file, out, show)
+            suits = sorted({suit for suit, _ in counts})
+            print(f"wrote {len(counts)} CSV files ({sum(counts.values())} rows) for {', '.join(suits)} under {out}")
+        else:
+            targets = export_bvh(args.file, out, show)
+            for suit, target in sorted(targets.items()):
+                print(f"wrote {target} ({suit})")
+    except KeyboardInterrupt:
+        print("margsuit export: interrupted: nothing was written (no partial file left)", file=sys.stderr)
+        return 130
     return 0

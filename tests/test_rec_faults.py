@@ -5,6 +5,7 @@ Real files, real processes (the command line), real Zenoh on loopback."""
 from __future__ import annotations
 
 import csv
+import math
 import os
 import re
 
@@ -167,3 +168,101 @@ def test_a_recording_that_hits_the_file_size_limit_stops_with_one_error_and_the_
     assert repaired.returncode == 0, repaired.stderr
     with open(path, "rb") as stream:
         assert make_reader(stream).get_summary().statistics.message_count > 1000
+
+
+def limit_file_size(limit: int):
+    """A preexec_fn: files the child writes cannot grow past ``limit`` bytes (writes fail, EFBIG)."""
+    import resource
+
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
+def test_export_that_cannot_write_is_one_line_and_leaves_earlier_files_as_they_were(chunked, tmp_path, run_cli):
+    path, _, _ = chunked
+    out = tmp_path / "out"
+    assert run_cli("export", path, "--format", "csv", "-o", str(out), "--no-progress").returncode == 0
+    assert run_cli("export", path, "--format", "bvh", "-o", str(out), "--no-progress").returncode == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert len(before) == 16  # 15 segments and the suit's BVH
+    for format in ("csv", "bvh"):
+        result = run_cli("export", path, "--format", format, "-o", str(out), "--no-progress", preexec_fn=limit_file_size(4000))
+        assert result.returncode == 2, result.stderr
+        assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert "File too large" in result.stderr and str(out) in result.stderr
+        assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before  # no partial file, none replaced
+    existing = tmp_path / "notes.txt"
+    existing.write_text("keep me")
+    for format in ("csv", "bvh"):
+        result = run_cli("export", path, "--format", format, "-o", str(existing), "--no-progress")
+        assert result.returncode == 2 and "is an existing file" in result.stderr
+    assert existing.read_text() == "keep me"
+
+
+def big_recording(path: str, seconds: float) -> None:
+    """Orientations of two suits at 100 Hz written straight through the recorder's file writer."""
+    from margsuit.server import messages
+    from margsuit.server.recorder import _File
+    from margsuit.skeleton.segments import SEGMENTS
+
+    file = _File(path, {"body": {"height_m": 1.8}})
+    channels = {
+        (suit, segment): file.channel(bus.orientation_key(suit, segment), messages.Orientation) for suit in ("suit0", "suit1") for segment in SEGMENTS
+    }
+    for tick in range(int(seconds * 100)):
+        t_ns = 1_000_000_000 + tick * 10_000_000
+        for (suit, segment), channel in channels.items():
+            angle = 0.001 * tick + 0.1 * len(segment)
+            q = (math.cos(angle), math.sin(angle), 0.0, 0.0)
+            data = messages.encode(messages.Orientation(t_ns=t_ns, seq=tick, q=q, rate=(0.0, 0.0, angle), cov_trace=0.1))
+            file.write(channel, t_ns, t_ns, data)
+    file.finish()
+
+
+def test_ctrl_c_during_an_export_exits_130_and_leaves_no_partial_file(tmp_path):
+    import fcntl
+    import pty
+    import select
+    import signal
+    import struct
+    import subprocess
+    import sys
+    import termios
+
+    path = str(tmp_path / "long.mcap")
+    big_recording(path, 120.0)
+    assert os.path.getsize(path) > 4 << 20
+    out = tmp_path / "out"
+    controller, terminal = pty.openpty()
+    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+    command = [sys.executable, "-m", "margsuit", "export", path, "--format", "csv", "-o", str(out)]
+    process = subprocess.Popen(command, stdin=terminal, stdout=terminal, stderr=terminal, close_fds=True)
+    os.close(terminal)
+    output = b""
+    interrupted = False
+    try:
+        while True:
+            ready, _, _ = select.select([controller], [], [], 30)
+            if not ready:
+                break
+            try:
+                chunk = os.read(controller, 4096)
+            except OSError:  # the terminal closed: the process is done
+                break
+            if not chunk:
+                break
+            output += chunk
+            if not interrupted and re.search(rb"export csv:\s+\d+%", output):
+                process.send_signal(signal.SIGINT)  # Ctrl-C while the bar moves
+                interrupted = True
+    finally:
+        process.wait(30)
+        os.close(controller)
+    text = output.decode(errors="replace")
+    assert interrupted, text
+    assert process.returncode == 130, text
+    assert "interrupted: nothing was written" in text and "Traceback" not in text
+    assert "100%" not in text  # the bar stops where the export stopped
+    assert not [p for p in out.rglob("*") if p.is_file()]
