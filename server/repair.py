@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from dataclasses import dataclass, replace
 
 from mcap.writer import CompressionType, Writer
@@ -173,11 +174,13 @@ def main(args: argparse.Namespace) -> int:
         recording.close()
         print(f"{path} is complete: nothing to repair")
         return 0
-    if args.output is not None:
-        report = repair(path, args.output, recording)
-    else:
-        temporary = f"{path}.repairing"
+    temporary = args.output if args.output is not None else f"{path}.repairing"
+    try:
         report = repair(path, temporary, recording)
+    except KeyboardInterrupt:
+        print(f"margsuit repair: interrupted: nothing was written ({path} is unchanged)", file=sys.stderr)
+        return 130
+    if args.output is None:
         backup = _free_name(f"{path}.orig")
         try:
             os.replace(path, backup)

@@ -171,6 +171,9 @@ class Replayer:
         if reestimate:
             from margsuit.server.reestimate import reestimator_for
 
+            if not any(_stream(channel.topic) == "imu" for channel in contents.channels.values()):
+                self.recording.close()
+                raise UserError(f"{path} holds no raw imu streams to re-estimate (replay it without --reestimate)")
             try:
                 self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel)
             except BaseException:

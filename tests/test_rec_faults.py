@@ -266,3 +266,43 @@ def test_ctrl_c_during_an_export_exits_130_and_leaves_no_partial_file(tmp_path):
     assert "interrupted: nothing was written" in text and "Traceback" not in text
     assert "100%" not in text  # the bar stops where the export stopped
     assert not [p for p in out.rglob("*") if p.is_file()]
+
+
+def test_ctrl_c_during_a_repair_exits_130_and_leaves_the_file_as_it_was(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    whole = str(tmp_path / "whole.mcap")
+    big_recording(whole, 120.0)
+    data = open(whole, "rb").read()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) - 1000])
+    temporary = tmp_path / "cut.mcap.repairing"
+    process = subprocess.Popen([sys.executable, "-m", "margsuit", "repair", str(cut)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (temporary.exists() and temporary.stat().st_size > 0) and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert process.poll() is None, "the repair ended before it could be interrupted"
+        process.send_signal(signal.SIGINT)  # Ctrl-C while the repaired copy is being written
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, stderr
+    assert "interrupted: nothing was written" in stderr and "Traceback" not in stderr
+    assert cut.read_bytes() == data[: len(data) - 1000]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "whole.mcap"]
+
+
+def test_reestimating_a_recording_without_raw_imu_streams_is_one_line(tmp_path, run_cli):
+    path = str(tmp_path / "orientations.mcap")
+    big_recording(path, 0.5)
+    result = run_cli("replay", path, "--headless", "--speed", "0", "--reestimate")
+    assert result.returncode == 2, result.stderr
+    assert "no raw imu streams to re-estimate" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    plain = run_cli("replay", path, "--headless", "--speed", "0")  # without --reestimate it replays
+    assert plain.returncode == 0 and "replay finished" in plain.stderr, plain.stderr
