@@ -527,7 +527,7 @@ def _block_at(data: bytes, offsets: np.ndarray, channels: np.ndarray | None = No
     holds a whole message record of that channel and log time (an index that does not match the
     chunk). Without: records cut at the chunk's end are dropped."""
     check = channels is not None
-    whole = offsets + _HEAD_DTYPE.itemsize <= len(data)
+    whole = (offsets >= 0) & (offsets + _HEAD_DTYPE.itemsize <= len(data))  # a damaged index may point anywhere
     if not whole.all():
         if check:
             return None

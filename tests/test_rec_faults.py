@@ -306,3 +306,26 @@ def test_reestimating_a_recording_without_raw_imu_streams_is_one_line(tmp_path, 
     assert "no raw imu streams to re-estimate" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     plain = run_cli("replay", path, "--headless", "--speed", "0")  # without --reestimate it replays
     assert plain.returncode == 0 and "replay finished" in plain.stderr, plain.stderr
+
+
+def test_a_message_index_pointing_far_outside_its_chunk_is_walked_past(chunked, tmp_path, endpoint):
+    """A damaged MessageIndex entry (an offset of 2**63 + 12345, negative as int64) reads as the chunk itself does."""
+    path, chunks, per_chunk = chunked
+    data = bytearray(open(path, "rb").read())
+    first = chunks[0].offset
+    length = int.from_bytes(data[first + 1 : first + 9], "little")
+    index = first + 9 + length
+    assert data[index] == 0x07  # the chunk's first MessageIndex record
+    entry = index + 9 + 6 + 8  # its first entry's offset
+    data[entry : entry + 8] = (2**63 + 12345).to_bytes(8, "little")
+    damaged = tmp_path / "damaged_index.mcap"
+    damaged.write_bytes(bytes(data))
+    with open_recording(path) as recording:
+        expected = [block.payloads() for block in recording.blocks()]
+    with open_recording(damaged) as recording:
+        assert [block.payloads() for block in recording.blocks()] == expected
+    with bus.open_session(listen=[endpoint]) as session, Replayer(session, str(damaged), speed=0.0) as replayer:
+        import threading
+
+        replayer.run(threading.Event())
+        assert replayer.published == sum(1 for topics in per_chunk for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)
