@@ -2,8 +2,9 @@
 
 A Zenoh callback only stamps the receive time and queues the bytes; one writer thread does
 the rest: opens and finishes files on ``record_start`` / ``record_stop`` Commands (on
-``margsuit/@control/command``), writes messages (log_time = receive wall time, publish_time =
-the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on
+``margsuit/@control/command``; an existing file is never replaced from there: ``NAME-1.mcap``,
+... is taken instead, and ``RecordState.path`` names it), writes messages (log_time = receive
+wall time, publish_time = the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on
 ``/<suit>/tf`` so Foxglove shows the avatar, flushes a chunk at least every
 ``FLUSH_INTERVAL_S`` (a kill -9 loses at most about that much) and publishes a
 ``RecordState`` on ``margsuit/@control/record`` at 1 Hz and on every change. A file that
@@ -83,6 +84,21 @@ def frame_transforms(suit: str, pose: messages.Pose, stamp_ns: int) -> FrameTran
         x, y, z, w = (float(v) for v in quaternion.to_xyzw(q_P_B))
         transform.rotation.x, transform.rotation.y, transform.rotation.z, transform.rotation.w = x, y, z, w
     return transforms
+
+
+def unused_path(path: str) -> str:
+    """``path``, or when a file of that name exists ``NAME-1.mcap``, ``NAME-2.mcap``, ...: the
+    first free name. A recording started from the viewer (whose file field keeps its name) never
+    replaces an earlier one; devices and folders are left to fail as themselves."""
+    if not os.path.isfile(path):
+        return path
+    stem, extension = os.path.splitext(path)
+    number = 1
+    while os.path.lexists(f"{stem}-{number}{extension}"):
+        number += 1
+    chosen = f"{stem}-{number}{extension}"
+    log.info("%s exists: recording to %s instead", path, chosen)
+    return chosen
 
 
 class _File:
@@ -374,7 +390,7 @@ class RecorderService:
                 log.error("%s", self._error)
                 self._publish_state()
                 return
-            self.start(path)
+            self.start(unused_path(os.path.expanduser(path)))
         elif command.action == "record_stop":
             self.stop()
 

@@ -329,3 +329,38 @@ def test_a_message_index_pointing_far_outside_its_chunk_is_walked_past(chunked, 
 
         replayer.run(threading.Event())
         assert replayer.published == sum(1 for topics in per_chunk for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)
+
+
+def test_record_start_from_the_viewer_twice_with_the_same_name_keeps_both_files(tmp_path):
+    """The viewer's file field keeps its name: Record, Stop, Record again must not replace the first take."""
+    import msgspec
+
+    from margsuit.server import messages
+    from margsuit.server.recorder import RecorderService
+    from test_recording import StateWatcher, command, wait_matched, wait_until
+
+    path = str(tmp_path / "session.mcap")
+    second = str(tmp_path / "session-1.mcap")
+    endpoint = bus.free_tcp_endpoint()
+    sample = simulated_messages(1)[1][1]
+    with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
+        watcher = StateWatcher(client)
+        with RecorderService(server, None, {}) as recorder:
+            imu = bus.publisher(client, bus.imu_key("suit0", "head"))
+            for take, expected in ((0, path), (1, second)):
+                command(client, "record_start", path=path)
+                watcher.wait_for(lambda s, expected=expected: s.recording and s.path == expected)
+                wait_matched(imu)
+                before = recorder.messages_written
+                for seq in range(3):
+                    imu.put(messages.encode(msgspec.structs.replace(sample, seq=take * 10 + seq)))
+                wait_until(lambda before=before: recorder.messages_written >= before + 3)
+                command(client, "record_stop")
+                watcher.wait_for(lambda s, expected=expected: not s.recording and s.path == expected)
+                wait_until(lambda: not imu.matching_status.matching)
+            imu.undeclare()
+    for file, seqs in ((path, [0, 1, 2]), (second, [10, 11, 12])):
+        with open_recording(file) as recording:
+            assert recording.contents.complete
+            got = [messages.decode(messages.ImuSample, m.data).seq for m in recording.messages() if "/imu/" in m.topic]
+        assert got == seqs
