@@ -150,8 +150,7 @@ class Replayer:
         calibration: Any = None,
         parallel: bool | None = None,
     ):
-        if speed < 0:
-            raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
+        check_speed(speed)
         self.session = session
         self.path = path
         self.recording: McapFile = open_recording(path)
@@ -609,7 +608,7 @@ class Replayer:
                     self.playing = False
                 elif command.action == "speed":
                     value = float(args.get("value", self.speed))
-                    if value < 0:
+                    if not value >= 0:
                         raise ValueError("negative speed")
                     self.speed = value
                 elif command.action == "loop":
@@ -655,9 +654,16 @@ def _run_frozen(replayer: Replayer, stop: threading.Event) -> None:
     replayer.run(stop)
 
 
-def check_replayable(path: str) -> None:
-    """UserError unless ``path`` is a recording with messages to replay (``run --source replay:``
-    checks this before any stage starts)."""
+def check_speed(speed: float) -> None:
+    """UserError unless ``speed`` is 0 (as fast as possible) or positive (not NaN)."""
+    if not speed >= 0:
+        raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
+
+
+def check_replayable(path: str, speed: float = 1.0) -> None:
+    """UserError unless ``path`` is a recording with messages to replay and ``speed`` a speed
+    (``run --source replay:`` checks this before any stage starts)."""
+    check_speed(speed)
     with open_recording(path) as recording:
         if recording.contents.message_count == 0 or recording.contents.start_time is None:
             raise UserError(f"{path} holds no messages to replay")
@@ -695,8 +701,7 @@ def main(args: argparse.Namespace) -> int:
     path = args.file
     if not os.path.exists(path):
         raise UserError(f"recording {path} does not exist")
-    if args.speed < 0:
-        raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {args.speed})")
+    check_speed(args.speed)
     if args.filter_name is not None:
         from margsuit.estimator import FILTER_NAMES
 

@@ -405,7 +405,7 @@ def validate(config: RunConfig) -> None:
     if spec.kind == "replay":
         from margsuit.server.replay import check_replayable
 
-        check_replayable(spec.path)
+        check_replayable(spec.path, config.speed)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
     if config.workers < 0:

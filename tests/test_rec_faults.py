@@ -364,3 +364,12 @@ def test_record_start_from_the_viewer_twice_with_the_same_name_keeps_both_files(
             assert recording.contents.complete
             got = [messages.decode(messages.ImuSample, m.data).seq for m in recording.messages() if "/imu/" in m.topic]
         assert got == seqs
+
+
+def test_a_bad_replay_speed_is_one_line_before_anything_starts(chunked, run_cli, endpoint):
+    path, _, _ = chunked
+    result = run_cli("run", "--headless", "--duration", "2", "--listen", endpoint, "--source", f"replay:{path}", "--speed", "-1")
+    assert result.returncode == 2, result.stderr
+    assert "--speed" in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    result = run_cli("replay", path, "--headless", "--speed", "nan")
+    assert result.returncode == 2 and "--speed" in result.stderr and "Traceback" not in result.stderr
