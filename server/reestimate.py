@@ -835,6 +835,12 @@ def reestimator_for(recording: Any, filter_name: str | None = None, calibration:
     metadata = {name: metadata_values(values) for name, values in recording.contents.metadata.items()}
     configuration = metadata.get("configuration") or metadata.get("config") or {}
     name = filter_name or configuration.get("filter_name") or configuration.get("filter") or DEFAULT_FILTER
+    from margsuit.estimator import FILTER_NAMES
+
+    if str(name) not in FILTER_NAMES:
+        raise UserError(
+            f"the recording's filter {name!r} is not one of this version's ({', '.join(FILTER_NAMES)}): choose one with --filter"
+        )
     body = body_of(metadata.get("body"))
     expected: dict[str, set[str]] = {}
     for channel in recording.contents.channels.values():

@@ -373,3 +373,14 @@ def test_a_bad_replay_speed_is_one_line_before_anything_starts(chunked, run_cli,
     assert "--speed" in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
     result = run_cli("replay", path, "--headless", "--speed", "nan")
     assert result.returncode == 2 and "--speed" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_reestimating_a_recording_made_with_a_filter_unknown_here_is_one_line(tmp_path, run_cli):
+    path = str(tmp_path / "other_filter.mcap")
+    record(path, simulated_messages(20), {"config": {"filter_name": "from-a-newer-version"}}, paced=False)
+    result = run_cli("replay", path, "--headless", "--speed", "0", "--reestimate")
+    assert result.returncode == 2, result.stderr
+    assert "from-a-newer-version" in result.stderr and "--filter" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    chosen = run_cli("replay", path, "--headless", "--speed", "0", "--reestimate", "--filter", "marins")
+    assert chosen.returncode == 0 and "replay finished" in chosen.stderr, chosen.stderr
