@@ -424,6 +424,8 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"unknown filter {config.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
     if config.record:
         _check_writable(config.record)
+        if spec.kind == "replay" and os.path.exists(config.record) and os.path.samefile(config.record, spec.path):
+            raise UserError(f"--record {config.record} is the recording being replayed: it would be overwritten; record to another file")
     if not 0.5 < config.height_m < 2.8:
         raise UserError(f"--height must be the wearer's height in metres (got {config.height_m})")
     if config.body:

@@ -384,3 +384,15 @@ def test_reestimating_a_recording_made_with_a_filter_unknown_here_is_one_line(tm
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     chosen = run_cli("replay", path, "--headless", "--speed", "0", "--reestimate", "--filter", "marins")
     assert chosen.returncode == 0 and "replay finished" in chosen.stderr, chosen.stderr
+
+
+def test_run_recording_onto_the_file_it_replays_is_refused_and_the_file_kept(chunked, tmp_path, run_cli, endpoint):
+    path, _, _ = chunked
+    copy = tmp_path / "take.mcap"
+    copy.write_bytes(open(path, "rb").read())
+    os.symlink(copy, tmp_path / "alias.mcap")
+    for target in (copy, tmp_path / "alias.mcap"):
+        result = run_cli("run", "--headless", "--duration", "3", "--listen", endpoint, "--source", f"replay:{copy}", "--record", str(target))
+        assert result.returncode == 2, result.stderr
+        assert "being replayed" in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert copy.read_bytes() == open(path, "rb").read()
