@@ -720,8 +720,8 @@ def main(args: argparse.Namespace) -> int:
             filter_name=args.filter_name,
         )
         with replayer:
-            log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
             try:
+                log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
                 if args.headless:
                     _run_frozen(replayer, stop)
                 else:
@@ -733,10 +733,14 @@ def main(args: argparse.Namespace) -> int:
             except KeyboardInterrupt:
                 stop.set()
             took = time.perf_counter() - replayer.started
+            how = f"stopped (Ctrl-C) at {replayer.position_ns * 1e-9:.1f} of {replayer.duration_s:.1f} s" if stop.is_set() else "finished"
             log.info(
-                "replay finished: %d messages published (%d had no subscriber) in %.2f s",
+                "replay %s: %d messages published (%d had no subscriber) in %.2f s",
+                how,
                 replayer.published,
                 replayer.unheard,
                 took,
             )
+            if replayer.recording.damaged:
+                log.warning("%d damaged chunk(s) of %s were skipped (see above)", len(replayer.recording.damaged), path)
     return 0

@@ -396,3 +396,26 @@ def test_run_recording_onto_the_file_it_replays_is_refused_and_the_file_kept(chu
         assert result.returncode == 2, result.stderr
         assert "being replayed" in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert copy.read_bytes() == open(path, "rb").read()
+
+
+def test_ctrl_c_during_a_replay_exits_0_and_says_where_it_stopped(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    path = str(tmp_path / "ten_seconds.mcap")
+    big_recording(path, 10.0)
+    process = subprocess.Popen([sys.executable, "-m", "margsuit", "replay", path, "--headless"], stderr=subprocess.PIPE, text=True)
+    try:
+        first = process.stderr.readline()
+        assert "replaying" in first, first
+        process.send_signal(signal.SIGINT)  # Ctrl-C during the 10 s at recorded timing
+        rest = process.stderr.read()
+        process.wait(30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0, rest
+    assert "replay stopped (Ctrl-C) at" in rest and "of 10.0 s" in rest and "replay finished" not in rest
+    assert "Traceback" not in rest
