@@ -401,7 +401,10 @@ class RecorderService:
             return
         self._last_count = file.messages
         file.abandon()
-        self._error = f"recording to {file.path} stopped: {error.strerror or error}"
+        self._error = (
+            f"recording to {file.path} stopped: {error.strerror or error}; what was written before is kept"
+            f" (`margsuit repair {file.path}` finishes the file)"
+        )
         log.error("%s", self._error)
 
     def _publish_state(self) -> None:

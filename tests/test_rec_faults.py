@@ -158,7 +158,7 @@ def test_a_recording_that_hits_the_file_size_limit_stops_with_one_error_and_the_
     assert result.returncode == 0, result.stderr
     errors = [line for line in result.stderr.splitlines() if " ERROR " in line]
     assert len(errors) == 2, result.stderr
-    assert f"recording to {path} stopped: File too large" in errors[0]
+    assert f"recording to {path} stopped: File too large" in errors[0] and "margsuit repair" in errors[0]
     assert "incomplete" in errors[1] and f"margsuit repair {path}" in errors[1]
     assert "recording finished" not in result.stderr and "Traceback" not in result.stderr
     # The session went on after the recorder's error: the run stopped at its duration, no stage died.
