@@ -265,6 +265,10 @@ class RecorderService:
                 self._file = None
                 self._error = f"cannot record to {path}: {error.strerror or error}"
                 log.error("%s", self._error)
+            except ValueError as error:  # a path no file can have (a NUL in it): the writer thread must live on
+                self._file = None
+                self._error = f"cannot record to {path!r}: {error}"
+                log.error("%s", self._error)
         self._publish_state()
         return self._file is not None
 

@@ -419,3 +419,23 @@ def test_ctrl_c_during_a_replay_exits_0_and_says_where_it_stopped(tmp_path):
     assert process.returncode == 0, rest
     assert "replay stopped (Ctrl-C) at" in rest and "of 10.0 s" in rest and "replay finished" not in rest
     assert "Traceback" not in rest
+
+
+def test_a_record_start_with_an_impossible_path_leaves_the_recorder_working(tmp_path):
+    """A NUL in the path (any bus client can send one) is an error in RecordState, not the end of the writer thread."""
+    from margsuit.server.recorder import RecorderService
+    from test_recording import StateWatcher, command
+
+    good = str(tmp_path / "after.mcap")
+    endpoint = bus.free_tcp_endpoint()
+    with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
+        watcher = StateWatcher(client)
+        with RecorderService(server, None, {}) as recorder:
+            command(client, "record_start", path=str(tmp_path / "a\x00b.mcap"))
+            state = watcher.wait_for(lambda s: "null" in s.error)
+            assert not state.recording
+            command(client, "record_start", path=good)
+            watcher.wait_for(lambda s: s.recording and s.path == good)
+            assert recorder._thread.is_alive()
+    with open_recording(good) as recording:
+        assert recording.contents.complete
