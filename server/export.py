@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import logging
 import os
 import sys
 from collections.abc import Callable
@@ -26,6 +27,8 @@ from margsuit.server import messages
 from margsuit.server.errors import UserError
 from margsuit.server.mcap_io import JSON_ENCODING, McapFile, metadata_values, open_recording
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+
+log = logging.getLogger(__name__)
 
 CSV_HEADER = ("time_s", "qw", "qx", "qy", "qz")
 SENSOR_STREAMS = ("imu", "orientation", "truth")
@@ -200,10 +203,14 @@ def read_poses(recording: McapFile, progress: Callable[[int], None] | None = Non
         parts = topic.split("/")
         return len(parts) == 3 and parts[0] == "margsuit" and not parts[1].startswith("@") and parts[2] == "pose"
 
+    malformed = 0
     for message in recording.messages(topics=is_pose, progress=progress):
         if message.encoding != JSON_ENCODING:
             continue
         pose = decode(message.data)
+        if not len(pose.segments) == len(pose.q) == len(pose.positions):
+            malformed += 1  # arrays that do not match the segment names: no frame can be made of it
+            continue
         q = np.tile(identity, (len(SEGMENTS), 1))
         root = np.zeros(3)
         for row, name in enumerate(pose.segments):
@@ -217,6 +224,8 @@ def read_poses(recording: McapFile, progress: Callable[[int], None] | None = Non
         times.append(pose.t_ns)
         qs.append(q)
         roots.append(root)
+    if malformed:
+        log.warning("%s: %d pose(s) whose arrays do not match their segments were left out", recording.path, malformed)
     return {
         suit: (np.asarray(times, dtype=np.int64), np.stack(qs), np.stack(roots)) for suit, (times, qs, roots) in frames.items()
     }

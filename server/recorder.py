@@ -191,6 +191,7 @@ class RecorderService:
         self._entered = False
         self._state_publisher = None
         self._kinds: dict[str, type[msgspec.Struct] | None] = {}
+        self._malformed: set[str] = set()  # pose keys already warned about
 
     # -- public ---------------------------------------------------------------------------
 
@@ -375,6 +376,12 @@ class RecorderService:
                     publish_time = message.t_ns if message is not None else _t_ns(data)
                     self._file.write(self._file.channel(key, kind), log_time, publish_time, data)
                     if kind is messages.Pose:
+                        if not len(message.segments) == len(message.q) == len(message.positions):
+                            # recorded as it came, but no transform tree can be made of it
+                            if key not in self._malformed:
+                                self._malformed.add(key)
+                                log.warning("a pose on %s whose arrays do not match its segments: no Foxglove transforms for it", key)
+                            continue
                         suit = key.split("/")[1]
                         transforms = frame_transforms(suit, message, log_time).SerializeToString()
                         self._file.write(self._file.tf_channel(tf_topic(suit)), log_time, message.t_ns, transforms)

@@ -439,3 +439,28 @@ def test_a_record_start_with_an_impossible_path_leaves_the_recorder_working(tmp_
             assert recorder._thread.is_alive()
     with open_recording(good) as recording:
         assert recording.contents.complete
+
+
+def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(tmp_path, run_cli):
+    """A pose whose arrays are shorter than its segment list (schema-valid JSON) ended the writer
+    thread: nothing after it was recorded. Now it is kept as it came, the tf and the BVH leave it out."""
+    import msgspec
+
+    from margsuit.server import messages
+    from margsuit.server.recorder import tf_topic
+
+    items = [(key, m) for key, m in simulated_messages(30, seed=12) if key.endswith("/pose")]
+    bad = msgspec.structs.replace(items[10][1], q=items[10][1].q[:3])
+    items[10] = (items[10][0], bad)
+    path = str(tmp_path / "malformed.mcap")
+    recorder = record(path, items, paced=False)
+    assert recorder.messages_written >= len(items)
+    with open_recording(path) as recording:
+        assert recording.contents.complete
+        topics = [m.topic for m in recording.messages()]
+    assert topics.count(bus.pose_key("suit0")) == len(items)
+    assert topics.count(tf_topic("suit0")) == len(items) - 1
+    result = run_cli("export", path, "--format", "bvh", "-o", str(tmp_path / "out.bvh"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert "1 pose(s) whose arrays do not match" in result.stderr and "Traceback" not in result.stderr
+    assert (tmp_path / "out.bvh").exists()
