@@ -374,6 +374,8 @@ class RecorderService:
                     continue
                 try:
                     publish_time = message.t_ns if message is not None else _t_ns(data)
+                    if not 0 <= publish_time < 1 << 64:
+                        publish_time = 0  # a t_ns no MCAP time can hold (a negative one): recorded as unknown
                     self._file.write(self._file.channel(key, kind), log_time, publish_time, data)
                     if kind is messages.Pose:
                         if not len(message.segments) == len(message.q) == len(message.positions):
@@ -384,7 +386,7 @@ class RecorderService:
                             continue
                         suit = key.split("/")[1]
                         transforms = frame_transforms(suit, message, log_time).SerializeToString()
-                        self._file.write(self._file.tf_channel(tf_topic(suit)), log_time, message.t_ns, transforms)
+                        self._file.write(self._file.tf_channel(tf_topic(suit)), log_time, publish_time, transforms)
                 except OSError as error:
                     self._fail(error)
                     failed = True

@@ -464,3 +464,30 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
     assert result.returncode == 0, result.stderr
     assert "1 pose(s) whose arrays do not match" in result.stderr and "Traceback" not in result.stderr
     assert (tmp_path / "out.bvh").exists()
+
+
+def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_path):
+    """t_ns = -5 cannot be an MCAP publish time (u64): it ended the writer thread (struct.error)."""
+    from margsuit.server import messages
+
+    items = [(key, m) for key, m in simulated_messages(5, seed=13) if "/imu/" in key]
+    path = str(tmp_path / "negative.mcap")
+    endpoint = bus.free_tcp_endpoint()
+    from margsuit.server.recorder import RecorderService
+    from test_recording import Publishers, wait_until
+
+    with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
+        with RecorderService(server, path, {}) as recorder:
+            publishers = Publishers(client, [key for key, _ in items])
+            publishers.wait_matched()
+            head = bus.imu_key("suit0", "head")
+            publishers.by_key[head].put(b'{"t_ns": -5, "seq": 99}')
+            for key, message in items:
+                publishers.put(key, message)
+            wait_until(lambda: recorder.received >= len(items) + 1, what="every message at the recorder")
+            publishers.close()
+    with open_recording(path) as recording:
+        assert recording.contents.complete
+        got = [(m.topic, m.publish_time, m.data) for m in recording.messages() if "/imu/" in m.topic]
+    assert got[0] == (head, 0, b'{"t_ns": -5, "seq": 99}')
+    assert [(topic, data) for topic, _, data in got[1:]] == [(key, messages.encode(m)) for key, m in items]
