@@ -154,6 +154,7 @@ def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> di
                 writers: dict[tuple[str, str], Any] = {}
                 counts: dict[tuple[str, str], int] = {}
                 decode = msgspec.json.Decoder(messages.Orientation).decode
+                undecodable = 0
                 for message in recording.messages(
                     topics=lambda topic: _sensor_topic(topic, "orientation") is not None, progress=bar.pass_callback()
                 ):
@@ -164,9 +165,15 @@ def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> di
                     if writer is None:
                         writer = writers[(suit, segment)] = _open_csv(Path(out_dir) / suit / f"{segment}.csv", outputs)
                         counts[(suit, segment)] = 0
-                    orientation = decode(message.data)
+                    try:
+                        orientation = decode(message.data)
+                    except msgspec.DecodeError:
+                        undecodable += 1
+                        continue
                     writer.writerow(((orientation.t_ns - start) / 1e9, *orientation.q))
                     counts[(suit, segment)] += 1
+                if undecodable:
+                    log.warning("%s: %d orientation message(s) that do not decode were left out", path, undecodable)
                 if counts:
                     outputs.commit()
             except BaseException:
@@ -207,7 +214,11 @@ def read_poses(recording: McapFile, progress: Callable[[int], None] | None = Non
     for message in recording.messages(topics=is_pose, progress=progress):
         if message.encoding != JSON_ENCODING:
             continue
-        pose = decode(message.data)
+        try:
+            pose = decode(message.data)
+        except msgspec.DecodeError:
+            malformed += 1
+            continue
         if not len(pose.segments) == len(pose.q) == len(pose.positions):
             malformed += 1  # arrays that do not match the segment names: no frame can be made of it
             continue
@@ -225,7 +236,7 @@ def read_poses(recording: McapFile, progress: Callable[[int], None] | None = Non
         qs.append(q)
         roots.append(root)
     if malformed:
-        log.warning("%s: %d pose(s) whose arrays do not match their segments were left out", recording.path, malformed)
+        log.warning("%s: %d pose(s) that do not decode or whose arrays do not match their segments were left out", recording.path, malformed)
     return {
         suit: (np.asarray(times, dtype=np.int64), np.stack(qs), np.stack(roots)) for suit, (times, qs, roots) in frames.items()
     }

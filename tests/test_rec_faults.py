@@ -462,7 +462,7 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
     assert topics.count(tf_topic("suit0")) == len(items) - 1
     result = run_cli("export", path, "--format", "bvh", "-o", str(tmp_path / "out.bvh"), "--no-progress")
     assert result.returncode == 0, result.stderr
-    assert "1 pose(s) whose arrays do not match" in result.stderr and "Traceback" not in result.stderr
+    assert "1 pose(s) that do not decode or whose arrays do not match" in result.stderr and "Traceback" not in result.stderr
     assert (tmp_path / "out.bvh").exists()
 
 
@@ -491,3 +491,29 @@ def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_pa
         got = [(m.topic, m.publish_time, m.data) for m in recording.messages() if "/imu/" in m.topic]
     assert got[0] == (head, 0, b'{"t_ns": -5, "seq": 99}')
     assert [(topic, data) for topic, _, data in got[1:]] == [(key, messages.encode(m)) for key, m in items]
+
+
+def test_export_leaves_out_messages_that_do_not_decode_with_a_warning(tmp_path, run_cli):
+    """The recorder keeps what was on the bus as it came: an orientation missing its fields (or a
+    pose that is not JSON) in a recording made the export a ValidationError traceback."""
+    from margsuit.server import messages
+    from margsuit.server.recorder import _File
+
+    items = [(key, m) for key, m in simulated_messages(10, seed=14) if "/orientation/" in key or key.endswith("/pose")]
+    path = str(tmp_path / "undecodable.mcap")
+    file = _File(path, {})
+    head, pose = bus.orientation_key("suit0", "head"), bus.pose_key("suit0")
+    for index, (key, message) in enumerate(items):
+        channel = file.channel(key, type(message))
+        file.write(channel, message.t_ns, message.t_ns, messages.encode(message))
+        if index == 40:
+            file.write(file.channel(head, messages.Orientation), message.t_ns, message.t_ns, b'{"t_ns": 5}')
+            file.write(file.channel(pose, messages.Pose), message.t_ns, message.t_ns, b"not json")
+    file.finish()
+    result = run_cli("export", path, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert "1 orientation message(s) that do not decode were left out" in result.stderr
+    assert csv_rows(tmp_path / "csv" / "suit0") == sum(1 for key, _ in items if "/orientation/" in key)
+    result = run_cli("export", path, "--format", "bvh", "-o", str(tmp_path / "out.bvh"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert "1 pose(s) that do not decode" in result.stderr and "Traceback" not in result.stderr
