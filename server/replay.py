@@ -492,8 +492,11 @@ class Replayer:
                 payload = data[start:end]
                 if route.stream == "pose":
                     # source_ns is the wall time the newest sample went out: now, in a replay.
-                    pose = messages.decode(messages.Pose, payload)
-                    payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                    try:
+                        pose = messages.decode(messages.Pose, payload)
+                        payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                    except msgspec.DecodeError:
+                        pass  # not a pose: it goes out as it was recorded
                 route.publisher.put(payload)
                 sent += 1
         if ticks_at and ticks_at[0][0] < last:

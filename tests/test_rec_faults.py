@@ -493,14 +493,12 @@ def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_pa
     assert [(topic, data) for topic, _, data in got[1:]] == [(key, messages.encode(m)) for key, m in items]
 
 
-def test_export_leaves_out_messages_that_do_not_decode_with_a_warning(tmp_path, run_cli):
-    """The recorder keeps what was on the bus as it came: an orientation missing its fields (or a
-    pose that is not JSON) in a recording made the export a ValidationError traceback."""
+def recording_with_undecodable_messages(path: str) -> list:
+    """Orientations and poses of one suit, an orientation missing its fields and a pose that is not JSON among them."""
     from margsuit.server import messages
     from margsuit.server.recorder import _File
 
     items = [(key, m) for key, m in simulated_messages(10, seed=14) if "/orientation/" in key or key.endswith("/pose")]
-    path = str(tmp_path / "undecodable.mcap")
     file = _File(path, {})
     head, pose = bus.orientation_key("suit0", "head"), bus.pose_key("suit0")
     for index, (key, message) in enumerate(items):
@@ -510,6 +508,14 @@ def test_export_leaves_out_messages_that_do_not_decode_with_a_warning(tmp_path, 
             file.write(file.channel(head, messages.Orientation), message.t_ns, message.t_ns, b'{"t_ns": 5}')
             file.write(file.channel(pose, messages.Pose), message.t_ns, message.t_ns, b"not json")
     file.finish()
+    return items
+
+
+def test_export_leaves_out_messages_that_do_not_decode_with_a_warning(tmp_path, run_cli):
+    """The recorder keeps what was on the bus as it came: an orientation missing its fields (or a
+    pose that is not JSON) in a recording made the export a ValidationError traceback."""
+    path = str(tmp_path / "undecodable.mcap")
+    items = recording_with_undecodable_messages(path)
     result = run_cli("export", path, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "1 orientation message(s) that do not decode were left out" in result.stderr
@@ -517,3 +523,32 @@ def test_export_leaves_out_messages_that_do_not_decode_with_a_warning(tmp_path, 
     result = run_cli("export", path, "--format", "bvh", "-o", str(tmp_path / "out.bvh"), "--no-progress")
     assert result.returncode == 0, result.stderr
     assert "1 pose(s) that do not decode" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_replay_sends_a_recorded_pose_that_does_not_decode_as_it_was(tmp_path, sessions_pair):
+    """Replaying a pose renews its source_ns: one that is not JSON made the replay a DecodeError traceback."""
+    import threading
+
+    path = str(tmp_path / "undecodable.mcap")
+    items = recording_with_undecodable_messages(path)
+    server, client = sessions_pair
+    got: list[bytes] = []
+    subscriber = client.declare_subscriber(bus.pose_key("suit0"), lambda sample: got.append(sample.payload.to_bytes()))
+    publisher = bus.publisher(server, bus.pose_key("suit0"))
+    from test_recording import wait_matched, wait_until
+
+    wait_matched(publisher)
+    publisher.undeclare()
+    with Replayer(server, path, speed=0.0) as replayer:
+        replayer.run(threading.Event())
+    poses = sum(1 for key, _ in items if key.endswith("/pose"))
+    wait_until(lambda: len(got) >= poses + 1)
+    assert b"not json" in got
+    subscriber.undeclare()
+
+
+@pytest.fixture
+def sessions_pair():
+    endpoint = bus.free_tcp_endpoint()
+    with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
+        yield server, client
