@@ -2,8 +2,9 @@
 
 A Zenoh callback only stamps the receive time and queues the bytes; one writer thread does
 the rest: opens and finishes files on ``record_start`` / ``record_stop`` Commands (on
-``margsuit/@control/command``), writes messages (log_time = receive wall time, publish_time =
-the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on
+``margsuit/@control/command``; an existing file is never replaced from there: ``NAME-1.mcap``,
+... is taken instead, and ``RecordState.path`` names it), writes messages (log_time = receive
+wall time, publish_time = the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on
 ``/<suit>/tf`` so Foxglove shows the avatar, flushes a chunk at least every
 ``FLUSH_INTERVAL_S`` (a kill -9 loses at most about that much) and publishes a
 ``RecordState`` on ``margsuit/@control/record`` at 1 Hz and on every change. A file that
@@ -83,6 +84,21 @@ def frame_transforms(suit: str, pose: messages.Pose, stamp_ns: int) -> FrameTran
         x, y, z, w = (float(v) for v in quaternion.to_xyzw(q_P_B))
         transform.rotation.x, transform.rotation.y, transform.rotation.z, transform.rotation.w = x, y, z, w
     return transforms
+
+
+def unused_path(path: str) -> str:
+    """``path``, or when a file of that name exists ``NAME-1.mcap``, ``NAME-2.mcap``, ...: the
+    first free name. A recording started from the viewer (whose file field keeps its name) never
+    replaces an earlier one; devices and folders are left to fail as themselves."""
+    if not os.path.isfile(path):
+        return path
+    stem, extension = os.path.splitext(path)
+    number = 1
+    while os.path.lexists(f"{stem}-{number}{extension}"):
+        number += 1
+    chosen = f"{stem}-{number}{extension}"
+    log.info("%s exists: recording to %s instead", path, chosen)
+    return chosen
 
 
 class _File:
@@ -175,6 +191,7 @@ class RecorderService:
         self._entered = False
         self._state_publisher = None
         self._kinds: dict[str, type[msgspec.Struct] | None] = {}
+        self._malformed: set[str] = set()  # pose keys already warned about
 
     # -- public ---------------------------------------------------------------------------
 
@@ -248,6 +265,10 @@ class RecorderService:
             except OSError as error:
                 self._file = None
                 self._error = f"cannot record to {path}: {error.strerror or error}"
+                log.error("%s", self._error)
+            except ValueError as error:  # a path no file can have (a NUL in it): the writer thread must live on
+                self._file = None
+                self._error = f"cannot record to {path!r}: {error}"
                 log.error("%s", self._error)
         self._publish_state()
         return self._file is not None
@@ -353,11 +374,19 @@ class RecorderService:
                     continue
                 try:
                     publish_time = message.t_ns if message is not None else _t_ns(data)
+                    if not 0 <= publish_time < 1 << 64:
+                        publish_time = 0  # a t_ns no MCAP time can hold (a negative one): recorded as unknown
                     self._file.write(self._file.channel(key, kind), log_time, publish_time, data)
                     if kind is messages.Pose:
+                        if not len(message.segments) == len(message.q) == len(message.positions):
+                            # recorded as it came, but no transform tree can be made of it
+                            if key not in self._malformed:
+                                self._malformed.add(key)
+                                log.warning("a pose on %s whose arrays do not match its segments: no Foxglove transforms for it", key)
+                            continue
                         suit = key.split("/")[1]
                         transforms = frame_transforms(suit, message, log_time).SerializeToString()
-                        self._file.write(self._file.tf_channel(tf_topic(suit)), log_time, message.t_ns, transforms)
+                        self._file.write(self._file.tf_channel(tf_topic(suit)), log_time, publish_time, transforms)
                 except OSError as error:
                     self._fail(error)
                     failed = True
@@ -374,7 +403,7 @@ class RecorderService:
                 log.error("%s", self._error)
                 self._publish_state()
                 return
-            self.start(path)
+            self.start(unused_path(os.path.expanduser(path)))
         elif command.action == "record_stop":
             self.stop()
 
@@ -385,7 +414,10 @@ class RecorderService:
             return
         self._last_count = file.messages
         file.abandon()
-        self._error = f"recording to {file.path} stopped: {error.strerror or error}"
+        self._error = (
+            f"recording to {file.path} stopped: {error.strerror or error}; what was written before is kept"
+            f" (`margsuit repair {file.path}` finishes the file)"
+        )
         log.error("%s", self._error)
 
     def _publish_state(self) -> None:
@@ -403,6 +435,26 @@ class RecorderService:
                 error=self._error,
             )
             publisher.put(messages.encode(state))
+
+
+def finished_message(path: str) -> tuple[int, str]:
+    """The logging level and the line with which a run reports its recording at the end: a file
+    that is not whole (the recorder stopped on an error) is said to be so, with the way to recover it."""
+    from margsuit.errors import UserError
+    from margsuit.server.mcap_io import open_recording
+
+    try:
+        with open_recording(path) as recording:
+            contents = recording.contents
+    except UserError:
+        return logging.ERROR, f"nothing was recorded to {path} (see the recorder's error above)"
+    span = 0.0 if contents.start_time is None else (contents.end_time - contents.start_time) * 1e-9
+    if not contents.complete:
+        return logging.ERROR, (
+            f"recording {path} is incomplete (the recorder stopped on an error, see above): {contents.message_count} "
+            f"messages, {span:.1f} s; `margsuit repair {path}` makes it whole"
+        )
+    return logging.INFO, f"recording finished: {path} ({contents.message_count} messages, {span:.1f} s)"
 
 
 class _TimeOnly(msgspec.Struct):

@@ -404,7 +404,9 @@ def validate(config: RunConfig) -> None:
 
         parse_mapping(config.mapping)
     if spec.kind == "replay":
-        _check_readable(spec.path)
+        from margsuit.server.replay import check_replayable
+
+        check_replayable(spec.path, config.speed)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
     if config.workers < 0:
@@ -427,6 +429,8 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"unknown filter {config.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
     if config.record:
         _check_writable(config.record)
+        if spec.kind == "replay" and os.path.exists(config.record) and os.path.samefile(config.record, spec.path):
+            raise UserError(f"--record {config.record} is the recording being replayed: it would be overwritten; record to another file")
     if not 0.5 < config.height_m < 2.8:
         raise UserError(f"--height must be the wearer's height in metres (got {config.height_m})")
     if config.body:
@@ -450,6 +454,8 @@ def _check_readable(path: str) -> None:
 
 
 def _check_writable(path: str, what: str = "record to") -> None:
+    if os.path.isdir(path):
+        raise UserError(f"cannot {what} {path}: it is a folder; give a file name")
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise UserError(f"cannot {what} {path}: folder {directory} does not exist")
@@ -516,7 +522,9 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                     viewer.__exit__(None, None, None)
                 signal.signal(signal.SIGTERM, previous_term)
     if config.record:
-        log.info("recording finished: %s", config.record)
+        from margsuit.server.recorder import finished_message
+
+        log.log(*finished_message(config.record))
     return 0
 
 
