@@ -375,7 +375,9 @@ class RecorderService:
                 try:
                     publish_time = message.t_ns if message is not None else _t_ns(data)
                     if not 0 <= publish_time < 1 << 64:
-                        publish_time = 0  # a t_ns no MCAP time can hold (a negative one): recorded as unknown
+                        # a t_ns no MCAP time can hold (a negative one): the receive time stands in (not 0,
+                        # which would pass for the session's first sample time in an export)
+                        publish_time = log_time
                     self._file.write(self._file.channel(key, kind), log_time, publish_time, data)
                     if kind is messages.Pose:
                         if not len(message.segments) == len(message.q) == len(message.positions):

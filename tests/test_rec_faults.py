@@ -467,7 +467,8 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
 
 
 def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_path):
-    """t_ns = -5 cannot be an MCAP publish time (u64): it ended the writer thread (struct.error)."""
+    """t_ns = -5 cannot be an MCAP publish time (u64): it ended the writer thread (struct.error).
+    Now the receive time stands in for it."""
     from margsuit.server import messages
 
     items = [(key, m) for key, m in simulated_messages(5, seed=13) if "/imu/" in key]
@@ -488,7 +489,7 @@ def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_pa
             publishers.close()
     with open_recording(path) as recording:
         assert recording.contents.complete
-        got = [(m.topic, m.publish_time, m.data) for m in recording.messages() if "/imu/" in m.topic]
+        got = [(m.topic, m.publish_time - m.log_time, m.data) for m in recording.messages() if "/imu/" in m.topic]
     assert got[0] == (head, 0, b'{"t_ns": -5, "seq": 99}')
     assert [(topic, data) for topic, _, data in got[1:]] == [(key, messages.encode(m)) for key, m in items]
 
