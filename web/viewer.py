@@ -48,6 +48,15 @@ FOLLOW_STEP_M = 0.01  # the camera moves once the avatars have moved this far
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")
 
 
+def _root_of(pose: messages.Pose | None) -> np.ndarray:
+    """A pose's pelvis position, or the mean of its joints without a pelvis; zero without a pose."""
+    if pose is None or not pose.positions:
+        return np.zeros(3)
+    if "pelvis" in pose.segments:
+        return np.asarray(pose.positions[pose.segments.index("pelvis")], dtype=float)
+    return np.mean(pose.positions, axis=0)
+
+
 @dataclasses.dataclass
 class _SuitView:
     """Scene handles and newest messages of one suit."""
@@ -154,7 +163,8 @@ class Viewer:
         self._replay_shown = False
         self._traces = _Traces(capacity=4000)
         self._countdown: threading.Thread | None = None
-        self._followed: np.ndarray | None = None  # the avatars' floor centre (x, y, 0) the cameras look over
+        self._followed: np.ndarray | None = None  # the avatars' roots' centre (x, y, 0) the cameras follow
+        self._follow_offset = np.zeros(3)  # the cameras' look-at point from that centre
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -352,20 +362,21 @@ class Viewer:
     def _segment_color(self, view: _SuitView, segment: str) -> tuple[int, int, int]:
         return SILENT_COLOR if segment in view.silent else COLORS[shapes.side_of(segment)]
 
-    def _centre(self) -> np.ndarray:
-        """The avatars' centre on the floor (x, y, 0), m, as drawn (suit offsets included)."""
+    def _centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the avatars are on the floor (x, y, 0), m, as drawn (suit offsets included): the
+        mean of all their joints (what the framing looks at) and of their roots (what the follow
+        tracks: the pelvis, which a swinging limb does not move)."""
         with self._lock:
-            centres = [
-                view.offset + (np.mean(view.pose.positions, axis=0) if view.pose and view.pose.positions else 0.0)
-                for view in self._suits.values()
-            ]
-        centre = np.mean(centres, axis=0)
-        return np.array([centre[0], centre[1], 0.0])
+            poses = [(view.offset, view.pose) for view in self._suits.values()]
+        joints = np.mean([offset + (np.mean(pose.positions, axis=0) if pose and pose.positions else 0.0) for offset, pose in poses], axis=0)
+        roots = np.mean([offset + _root_of(pose) for offset, pose in poses], axis=0)
+        return np.array([joints[0], joints[1], 0.0]), np.array([roots[0], roots[1], 0.0])
 
     def _frame_camera(self, initial: bool = False, clients: bool = False) -> None:
         """Point the camera at the avatars: for new pages, and optionally for open ones."""
-        self._followed = self._centre()
-        look_at = self._followed + np.array([0.0, 0.0, 0.5 * self.body_height])
+        centre, self._followed = self._centres()
+        look_at = centre + np.array([0.0, 0.0, 0.5 * self.body_height])
+        self._follow_offset = look_at - self._followed  # the look-at point, from the roots' centre
         spread = SUIT_SPACING * (len(self._suits) - 1) + self.body_height
         distance = 0.8 * spread + 1.4
         position = look_at + np.array([distance, -0.45 * distance, 0.35 * distance])
@@ -385,11 +396,11 @@ class Viewer:
         its user's orbit (direction and distance) around the avatars' centre. Off: "Follow avatars"."""
         if self._followed is None or not self._follow_box.value:
             return
-        centre = self._centre()
-        if np.hypot(*(centre - self._followed)[:2]) < FOLLOW_STEP_M:
+        _, roots = self._centres()
+        if np.hypot(*(roots - self._followed)[:2]) < FOLLOW_STEP_M:
             return
-        self._followed = centre
-        look_at = centre + np.array([0.0, 0.0, 0.5 * self.body_height])
+        self._followed = roots
+        look_at = roots + self._follow_offset
         camera = self.server.initial_camera
         orbit = np.asarray(camera.position) - np.asarray(camera.look_at)
         camera.position, camera.look_at = look_at + orbit, look_at
