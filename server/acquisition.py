@@ -24,6 +24,7 @@ from margsuit.skeleton.segments import SEGMENTS
 log = logging.getLogger("margsuit.acquisition")
 
 DEFAULT_BAUD = 921600  # 15 sensors x 100 Hz of binary frames need ~580 kbit/s
+MAX_BAUD = 2**31 - 1  # termios takes the rate as a C int
 STATUS_PERIOD_S = 0.5  # s, 2 Hz status
 SIMULATION_BLOCK_S = 0.5  # s of samples simulated per numpy call (the per-call cost dominates small blocks)
 MAX_LAG_S = 1.0  # s behind schedule before the simulator drops samples to catch up
@@ -60,7 +61,7 @@ def parse_source_spec(text: str) -> SourceSpec:
         baud_text = match["baud"]
         baud = DEFAULT_BAUD
         if baud_text is not None:
-            if not baud_text.isdigit() or int(baud_text) <= 0:
+            if not baud_text.isdigit() or not 0 < int(baud_text) <= MAX_BAUD:
                 raise UserError(f"bad baud rate {baud_text!r} in {text!r}: expected a positive integer, e.g. @921600")
             baud = int(baud_text)
         return SourceSpec("serial", port=match["port"], baud=baud)

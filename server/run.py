@@ -19,6 +19,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 STAGE_TOKENS = "margsuit/@pool/stage/*"
 DRAIN_S = 0.5
 FREEZE_AFTER_S = (2.0, 8.0)  # s after a stage starts, see _keep_collections_short  # after the source stops, time for the last samples to reach the pose and the file
+USER_ERROR_EXIT = 2  # a stage that stopped on a UserError exits with this (the command line's code for one)
 
 
 class SharedFlag:
@@ -136,6 +138,10 @@ def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop,
         logging.getLogger(f"margsuit.{name}").warning("%s: asked for %s scheduling, runs at %s", name, policy, got)
     try:
         target(stop=stop, ready=ready, **kwargs)
+    except UserError as error:
+        # The user's mistake (a serial port that went away or cannot be opened): one line, no traceback.
+        print(f"margsuit run: error: {error}", file=sys.stderr, flush=True)
+        sys.exit(USER_ERROR_EXIT)
     except Exception:
         logging.getLogger(f"margsuit.{name}").exception("%s stopped on an error", name)
         raise
@@ -300,6 +306,7 @@ class Pipeline:
         self.stop_source = SharedFlag(self.context)
         self.stop_rest = SharedFlag(self.context)
         self.processes: dict[str, multiprocessing.Process] = {}
+        self.exit_code = 0  # of the run: USER_ERROR_EXIT or 1 once a stage other than a worker failed
         self.policy = scheduling.resolve(config.priority, samples_per_s=config.suits * len(SEGMENTS) * config.rate_hz)
 
     def _spawn(self, name: str, target, stop, **kwargs) -> multiprocessing.Process:
@@ -358,6 +365,7 @@ class Pipeline:
                 elif name == "source" and process.exitcode == 0:
                     return "the source finished"
                 else:
+                    self.exit_code = USER_ERROR_EXIT if process.exitcode == USER_ERROR_EXIT else 1
                     return f"the {name} stage stopped (exit code {process.exitcode})"
         return None
 
@@ -404,6 +412,10 @@ def validate(config: RunConfig) -> None:
         parse_mapping(config.mapping)
     if spec.kind == "replay":
         _check_readable(spec.path)
+    if spec.kind == "serial":
+        from margsuit.server.serial_source import check_port
+
+        check_port(spec.port)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
     if config.workers < 0:
@@ -488,11 +500,14 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                 on_started(pipeline)
             # --duration counts from the first samples, not from the processes' start-up.
             source_ready = pipeline.processes["source"].ready
-            while not stop.is_set() and not source_ready.wait(0.1) and not pipeline.check(set()):
-                pass
-            deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
             reported: set[str] = set()
-            while not stop.is_set():
+            reason = None
+            while not stop.is_set() and not source_ready.wait(0.1) and not (reason := pipeline.check(reported)):
+                pass
+            if reason:
+                log.info("stopping: %s", reason)
+            deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
+            while not stop.is_set() and not reason:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 reason = pipeline.check(reported)
@@ -512,7 +527,7 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                 signal.signal(signal.SIGTERM, previous_term)
     if config.record:
         log.info("recording finished: %s", config.record)
-    return 0
+    return pipeline.exit_code
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import stat
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -140,6 +141,25 @@ class HubDecoder:
         out.append(DecodedSample(index, segment, sample, dropped))
 
 
+def check_port(port: str) -> None:
+    """UserError unless ``port`` is a character device this user may read and write.
+
+    Checked without opening it: opening a pseudo-terminal tells an emulator that its reader is
+    there, and it would start streaming before the run reads.
+    """
+    try:
+        mode = os.stat(port).st_mode
+    except FileNotFoundError:
+        raise UserError(f"serial port {port} does not exist (is the hub plugged in? try `margsuit emulate pty`)") from None
+    except OSError as error:
+        raise UserError(f"cannot open serial port {port}: {error.strerror}") from None
+    if not stat.S_ISCHR(mode):
+        raise UserError(f"{port} is not a serial port (not a character device)")
+    if not os.access(port, os.R_OK | os.W_OK):
+        raise UserError(f"cannot open serial port {port}: permission denied (is this user in the port's group, "
+                        f"e.g. dialout?)")
+
+
 @dataclass
 class SerialReader:
     """Bytes from a serial port, surviving unplug and replug; ``events`` collects what happened."""
@@ -153,12 +173,11 @@ class SerialReader:
 
     def open_first(self) -> serial.Serial:
         """Open the port once; UserError when it does not exist or cannot be opened."""
-        if not os.path.exists(self.port):
-            raise UserError(f"serial port {self.port} does not exist (is the hub plugged in? try `margsuit emulate pty`)")
+        check_port(self.port)
         try:
             return self._open()
-        except (serial.SerialException, OSError) as error:
-            raise UserError(f"cannot open serial port {self.port}: {error}") from None
+        except (serial.SerialException, OSError, ValueError, OverflowError) as error:
+            raise UserError(f"cannot open serial port {self.port} at {self.baud} baud: {error}") from None
 
     def _open(self) -> serial.Serial:
         # exclusive: a second reader on the same port would steal bytes from this one
@@ -173,7 +192,7 @@ class SerialReader:
             if port is None:
                 try:
                     port = self._open()
-                except (serial.SerialException, OSError, ValueError):
+                except (serial.SerialException, OSError, ValueError, OverflowError):
                     if self.stop.wait(backoff):
                         return
                     backoff = min(2 * backoff, BACKOFF_MAX_S)
