@@ -13,6 +13,7 @@ first, lets the pipeline drain, then stops the rest; the recording is finished; 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import logging
 import multiprocessing
@@ -126,8 +127,9 @@ def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop,
            policy: str = "normal") -> None:
     """Entry of every stage process: Ctrl-C and SIGTERM go to the parent, which stops us in order."""
     got = scheduling.apply(policy)  # before any thread is started, so that all of them inherit it
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # discards one held since the start
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # blocked by the parent for our start-up
     _keep_collections_short()
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
@@ -158,6 +160,31 @@ def _keep_collections_short() -> None:
         timer = threading.Timer(delay_s, gc.freeze)
         timer.daemon = True
         timer.start()
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _stop_signals_held_for_children():
+    """Processes started inside hold Ctrl-C and SIGTERM until ``_child`` ignores them.
+
+    A terminal's Ctrl-C (and ``timeout``, a service manager) signals the whole process group; a
+    stage still importing when it came died with a KeyboardInterrupt traceback (or silently, on
+    SIGTERM). The signal mask of this thread is inherited through the spawn's fork and exec: the
+    stage starts with them blocked, so they wait, and ``_child`` discards them. Only this thread
+    blocks them meanwhile: a signal for this process is taken by one of its other threads and
+    its Python handler still runs. Multiprocessing's resource tracker, started with the first
+    process, unblocks them when it has started: it is started first, outside.
+    """
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _announce(session, name: str, ready):
@@ -315,7 +342,8 @@ class Pipeline:
             target=_child, args=(name, target, kwargs, stop, ready, self.verbose, self.policy), name=f"margsuit-{name}",
             daemon=False
         )
-        process.start()
+        with _stop_signals_held_for_children():
+            process.start()
         process.ready = ready  # type: ignore[attr-defined]
         self.processes[name] = process
         return process
@@ -479,7 +507,10 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
     """Run the live pipeline until Ctrl-C, SIGTERM or the duration; returns the exit code."""
     validate(config)
     stop = threading.Event()
-    previous_term = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # Ctrl-C sets the flag too rather than raising KeyboardInterrupt: raised inside a stage's
+    # start it cut the data the stage reads (EOFError traceback), and a second Ctrl-C during the
+    # drain would have cut the orderly stop short.
+    previous = {number: signal.signal(number, lambda *_: stop.set()) for number in STOP_SIGNALS}
     with bus.open_session(connect=config.connect, listen=[config.listen]) as session, \
             bus.watch_connections(session, config.connect, log):
         pipeline = Pipeline(config, config.listen, verbose)
@@ -524,7 +555,8 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
             finally:
                 if viewer is not None:
                     viewer.__exit__(None, None, None)
-                signal.signal(signal.SIGTERM, previous_term)
+                for number, handler in previous.items():
+                    signal.signal(number, handler)
     if config.record:
         log.info("recording finished: %s", config.record)
     return pipeline.exit_code

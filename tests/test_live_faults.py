@@ -51,3 +51,72 @@ def test_a_port_the_source_stage_cannot_open_is_one_line_and_exit_2(run_cli, end
 def test_a_baud_rate_beyond_a_c_int_is_refused(run_cli, endpoint):
     result = run_cli("run", "--headless", "--duration", "1", "--source", "serial:/dev/null@99999999999", "--listen", endpoint)
     _one_error_line(result, "bad baud rate")
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def _alive(pids) -> list[int]:
+    alive = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                if "zombie" not in f.read():
+                    alive.append(pid)
+        except FileNotFoundError:
+            pass
+    return alive
+
+
+@pytest.mark.parametrize("started", [3, 5])  # resource tracker + recorder + pose; + the workers
+@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_the_group_while_the_stages_start_stops_cleanly(tmp_path, endpoint, signal_number, started):
+    """Ctrl-C in a terminal signals every process of the group, stages that are still importing too."""
+    process = subprocess.Popen(
+        margsuit_command("run", "--headless", "--listen", endpoint, "--record", str(tmp_path / "early.mcap")),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and len(_children(process.pid)) < started and process.poll() is None:
+        time.sleep(0.01)
+    stages = _children(process.pid)
+    assert len(stages) >= started, stages
+    os.killpg(process.pid, signal_number)
+    out, _ = process.communicate(timeout=40)
+    assert process.returncode == 0, out[-3000:]
+    assert "Traceback" not in out and "KeyboardInterrupt" not in out, out[-3000:]
+    deadline = time.monotonic() + 10
+    while _alive(stages) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(stages), f"stages left running: {_alive(stages)}"
+
+
+def test_a_second_ctrl_c_during_the_drain_still_finishes_the_file(tmp_path, endpoint):
+    """An impatient user presses Ctrl-C twice: the second one must not cut the orderly stop short
+    (it raised KeyboardInterrupt inside the stop: the stages were never told to stop, the run hung
+    joining them and the recording was left unfinished)."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "twice.mcap"
+    process = subprocess.Popen(
+        margsuit_command("run", "--headless", "--record", str(path), "--listen", endpoint),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 20_000):
+            time.sleep(0.2)
+        os.killpg(process.pid, signal.SIGINT)
+        time.sleep(0.3)  # inside the drain (DRAIN_S) or the stages' join
+        os.killpg(process.pid, signal.SIGINT)
+        out, _ = process.communicate(timeout=40)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    assert process.returncode == 0, out[-3000:]
+    assert "Traceback" not in out, out[-3000:]
+    with open(path, "rb") as f:
+        assert make_reader(f).get_summary() is not None, "the file was not finished"
