@@ -37,6 +37,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 STAGE_TOKENS = "margsuit/@pool/stage/*"
 DRAIN_S = 0.5
 FREEZE_AFTER_S = (2.0, 8.0)  # s after a stage starts, see _keep_collections_short  # after the source stops, time for the last samples to reach the pose and the file
+WORKER_RESTARTS = 5  # a worker stage that dies is started again this many times (a crash loop is not hidden)
 USER_ERROR_EXIT = 2  # a stage that stopped on a UserError exits with this (the command line's code for one)
 
 
@@ -333,6 +334,8 @@ class Pipeline:
         self.stop_source = SharedFlag(self.context)
         self.stop_rest = SharedFlag(self.context)
         self.processes: dict[str, multiprocessing.Process] = {}
+        self._stages: dict[str, tuple] = {}  # name -> (target, stop flag, kwargs), to start it again
+        self.restarts: dict[str, int] = {}  # worker stage -> times started again
         self.exit_code = 0  # of the run: USER_ERROR_EXIT or 1 once a stage other than a worker failed
         self.policy = scheduling.resolve(config.priority, samples_per_s=config.suits * len(SEGMENTS) * config.rate_hz)
 
@@ -346,6 +349,7 @@ class Pipeline:
             process.start()
         process.ready = ready  # type: ignore[attr-defined]
         self.processes[name] = process
+        self._stages[name] = (target, stop, kwargs)
         return process
 
     def start(self) -> None:
@@ -388,14 +392,29 @@ class Pipeline:
             if process.exitcode is not None and name not in reported:
                 reported.add(name)
                 if name.startswith("worker"):
-                    log.warning("%s (pid %s) died with exit code %s; the other workers take over its segments",
-                                name, process.pid, process.exitcode)
+                    self._worker_died(name, process, reported)
                 elif name == "source" and process.exitcode == 0:
                     return "the source finished"
                 else:
                     self.exit_code = USER_ERROR_EXIT if process.exitcode == USER_ERROR_EXIT else 1
                     return f"the {name} stage stopped (exit code {process.exitcode})"
         return None
+
+    def _worker_died(self, name: str, process, reported: set[str]) -> None:
+        """Start a dead worker again: meanwhile the pool's other workers (if any) run its segments."""
+        how = f"was killed by signal {-process.exitcode}" if process.exitcode < 0 else f"exited with code {process.exitcode}"
+        others = [n for n, p in self.processes.items() if n.startswith("worker") and n != name and p.exitcode is None]
+        meanwhile = "the other workers run its segments meanwhile" if others else "no other worker here runs its segments meanwhile"
+        count = self.restarts.get(name, 0)
+        if count >= WORKER_RESTARTS or self.stop_rest.is_set():
+            log.error("%s (pid %s) %s; started %d times already, not again%s", name, process.pid, how, count + 1,
+                      "" if others else ": no orientations or poses until a `margsuit worker --connect` joins")
+            return
+        self.restarts[name] = count + 1
+        log.warning("%s (pid %s) %s; starting it again (%s)", name, process.pid, how, meanwhile)
+        target, stop, kwargs = self._stages[name]
+        self._spawn(name, target, stop, **kwargs)
+        reported.discard(name)
 
     def stop(self) -> None:
         self.stop_source.set()

@@ -120,3 +120,66 @@ def test_a_second_ctrl_c_during_the_drain_still_finishes_the_file(tmp_path, endp
     assert "Traceback" not in out, out[-3000:]
     with open(path, "rb") as f:
         assert make_reader(f).get_summary() is not None, "the file was not finished"
+
+
+def test_the_only_worker_killed_is_started_again_and_tracking_resumes(endpoint):
+    """kill -9 of the one worker of `--workers 1`: before, nothing ran the filters any more (while
+    the log said the other workers took over); now the stage is started again."""
+    from margsuit.skeleton.segments import SEGMENTS
+
+    process = subprocess.Popen(
+        margsuit_command("run", "--headless", "--duration", "40", "--workers", "1", "--listen", endpoint),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    output: list[str] = []
+    reader = threading.Thread(target=lambda: output.extend(process.stdout), daemon=True)
+    reader.start()
+    owners: dict[str, str] = {}
+    pids: dict[str, int] = {}
+    lock = threading.Lock()
+
+    def on_orientation(sample):
+        message = messages.decode(Orientation, sample.payload.to_bytes())
+        with lock:
+            owners[str(sample.key_expr).rsplit("/", 1)[-1]] = message.worker
+
+    def on_status(sample):
+        with lock:
+            for worker in messages.decode(Status, sample.payload.to_bytes()).workers:
+                pids[worker.worker] = worker.pid
+
+    def wait_until(predicate, timeout_s: float = 40) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with lock:
+                if predicate():
+                    return True
+            time.sleep(0.1)
+        return False
+
+    try:
+        with bus.open_session(connect=[endpoint]) as session:
+            subscribers = [session.declare_subscriber("margsuit/suit0/orientation/*", on_orientation),
+                           session.declare_subscriber("margsuit/suit0/status", on_status)]
+            assert wait_until(lambda: len(owners) == len(SEGMENTS) and set(owners.values()) <= set(pids)), \
+                f"the pool never came up: {owners}, {pids}\n{''.join(output)[-3000:]}"
+            with lock:
+                (victim,) = set(owners.values())
+            os.kill(pids[victim], signal.SIGKILL)
+            with lock:
+                owners.clear()
+            assert wait_until(lambda: len(owners) == len(SEGMENTS) and victim not in owners.values()), \
+                f"no worker took the segments over: {owners}\n{''.join(output)[-3000:]}"
+            for subscriber in subscribers:
+                subscriber.undeclare()
+    finally:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=30)
+        finally:
+            if process.poll() is None:
+                process.kill()
+        reader.join(timeout=5)
+    log = "".join(output)
+    assert process.returncode == 0, log[-3000:]
+    assert "worker0" in log and "killed by signal 9; starting it again" in log, log[-3000:]
