@@ -14,6 +14,7 @@ import argparse
 import logging
 import os
 import queue
+import signal
 import socket
 import threading
 import time
@@ -347,8 +348,12 @@ def main(args: argparse.Namespace) -> int:
     policy = scheduling.apply(scheduling.resolve(args.priority))  # before the session's threads start
     log.info("worker at %s scheduling", policy)
     stop = threading.Event()
+    # SIGTERM (a service manager, `kill`) leaves the pool as Ctrl-C does: segments released, exit 0.
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         run_worker(args.connect, args.listen or [bus.listen_towards(args.connect)], args.filter, stop, args.id)
     except KeyboardInterrupt:
         stop.set()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0

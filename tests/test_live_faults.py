@@ -183,3 +183,29 @@ def test_the_only_worker_killed_is_started_again_and_tracking_resumes(endpoint):
     log = "".join(output)
     assert process.returncode == 0, log[-3000:]
     assert "worker0" in log and "killed by signal 9; starting it again" in log, log[-3000:]
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM])
+def test_an_external_worker_leaves_the_pool_cleanly_on_a_signal(endpoint, signal_number):
+    """`margsuit worker` stopped by Ctrl-C or by a service manager's SIGTERM: exit 0, token withdrawn."""
+    with bus.open_session(listen=[endpoint]) as session:
+        worker = subprocess.Popen(margsuit_command("worker", "--connect", endpoint, "--id", "remote-x"),
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+        def members() -> set[str]:
+            return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(bus.WORKER_TOKENS) if r.ok}
+
+        try:
+            deadline = time.monotonic() + 30
+            while "remote-x" not in members() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert "remote-x" in members()
+            worker.send_signal(signal_number)
+            out, _ = worker.communicate(timeout=20)
+        finally:
+            if worker.poll() is None:
+                worker.kill()
+                worker.wait()
+        assert worker.returncode == 0, out[-3000:]
+        assert "Traceback" not in out, out[-3000:]
+        assert "remote-x" not in members()
