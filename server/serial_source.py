@@ -32,6 +32,8 @@ READ_TIMEOUT_S = 0.05  # s, longest a read blocks, so that stop and status are c
 BACKOFF_START_S = 0.1  # s, first wait before reopening a lost port
 BACKOFF_MAX_S = 2.0  # s, longest wait between reopen attempts
 HUB_RESET_US = 1_000_000  # us: hub time going back more than this is a hub restart
+DAMAGE_LOG_S = 5.0  # s, link damage is logged when first seen, then at most this often (status has it at 2 Hz)
+NO_DATA_S = 3.0  # s of an open port without a byte before the log says so
 
 
 @dataclass
@@ -256,6 +258,11 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
     decoder = HubDecoder(mapping)
     reported_unmapped: set[int] = set()
     reported_counters = dataclasses.replace(parser.counters)
+    logged_counters = dataclasses.replace(parser.counters)  # what the log has told of the link damage
+    next_damage_log = 0.0
+    opened_at = time.monotonic()
+    received_bytes = 0
+    said_no_data = False
     encode = messages.encode
     health = channels.health
     try:
@@ -267,6 +274,7 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
             if data is None:
                 parser = StreamParser(counters=parser.counters)  # drop the torn tail
             elif data:
+                received_bytes += len(data)
                 now = time.monotonic()
                 for decoded in decoder.decode(parser.feed(data)):
                     publisher_of[decoded.index].put(encode(decoded.sample))
@@ -283,9 +291,24 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
                 if damage:
                     events.append(damage)
                 reported_counters = dataclasses.replace(parser.counters)
+                if now >= next_damage_log:
+                    # The status carries it; a headless run's user reads the log (a wrong baud rate is only garbage).
+                    damage = _damage_since(logged_counters, parser.counters)
+                    if damage:
+                        decoded = parser.counters.records - logged_counters.records
+                        log.warning("%s: %s%s", spec.port, damage, "" if decoded else
+                                    f"; nothing valid decoded: is the hub sending at {spec.baud} baud, the margsuit protocol?")
+                        logged_counters = dataclasses.replace(parser.counters)
+                        next_damage_log = now + DAMAGE_LOG_S
+                if not received_bytes and not said_no_data and now - opened_at >= NO_DATA_S and reader.connected:
+                    said_no_data = True
+                    log.warning("%s: no data received in %.0f s since it was opened (is the hub on and sending?)",
+                                spec.port, now - opened_at)
                 for index in decoder.unmapped.keys() - reported_unmapped:
                     reported_unmapped.add(index)
                     events.append(f"hub index {index} is not mapped to a segment: its samples are ignored")
+                    log.warning("%s: hub index %d is not mapped to a segment: its samples are ignored (see --mapping)",
+                                spec.port, index)
                 publish_status(channels, source, events, now=now)
                 events.clear()
     finally:

@@ -347,3 +347,40 @@ def test_decoder_counts_drops_duplicates_and_unmapped():
     lines = [Line(1000 * k, 0, (0.0,) * 9, 0) for k in (100, 101, 102, 103, 106, 107)]
     text = [d for d in HubDecoder({0: "pelvis"}).decode(lines, wall_ns=0)]
     assert [d.dropped for d in text] == [0, 0, 0, 0, 2, 0]
+
+
+def test_a_stream_of_garbage_is_said_in_the_log_with_a_baud_hint(sessions, hub, caplog):
+    """A wrong baud rate delivers only garbage: a headless run's log must say so, not stay quiet."""
+    import logging
+
+    session, collector = sessions
+    rng = np.random.default_rng(11)
+    garbage = [rng.integers(0, 256, 200, dtype=np.uint8).tobytes().replace(b"\xa5", b"\x00") for _ in range(50)]
+    caplog.set_level(logging.WARNING, logger="margsuit.serial")
+    with Running(session, hub.link, collector):
+        hub.write_paced(garbage, pause_s=0.01).join()
+        assert collector.wait_for(lambda c: any(e.startswith("link damage:") for e in c.events()))
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline and not any("link damage" in r.getMessage() for r in caplog.records):
+            time.sleep(0.05)
+    messages_logged = [r.getMessage() for r in caplog.records if "link damage" in r.getMessage()]
+    assert messages_logged and "bytes skipped" in messages_logged[0] and "921600 baud" in messages_logged[0], messages_logged
+    assert collector.count() == 0
+
+
+def test_an_unmapped_hub_index_and_a_silent_port_are_said_in_the_log(sessions, hub, caplog):
+    import logging
+
+    session, collector = sessions
+    caplog.set_level(logging.WARNING, logger="margsuit.serial")
+    with Running(session, hub.link, collector, mapping={0: "pelvis"}):
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline and not any("no data" in r.getMessage() for r in caplog.records):
+            time.sleep(0.05)
+        hub.write_paced(encoded(hub_frames(6, 5, indices=[0, 9])))
+        assert collector.wait_for(lambda c: c.count() == 5)
+        while time.monotonic() < deadline and not any("hub index 9" in r.getMessage() for r in caplog.records):
+            time.sleep(0.05)
+    logged = [r.getMessage() for r in caplog.records]
+    assert any("no data received" in m for m in logged), logged
+    assert sum("hub index 9 is not mapped" in m for m in logged) == 1, logged
