@@ -465,6 +465,9 @@ def validate(config: RunConfig) -> None:
         check_port(spec.port)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
+    if spec.kind == "serial" and config.suits != 1:
+        # One hub is one suit (suit0): the others would be waited for, shown empty and never fed.
+        raise UserError(f"--suits {config.suits} with a serial source: one hub is one suit; --suits is for the simulator")
     if config.workers < 0:
         raise UserError(f"--workers must be 0 (remote workers only) or more (got {config.workers})")
     if not config.rate_hz > 0:

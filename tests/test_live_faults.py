@@ -209,3 +209,17 @@ def test_an_external_worker_leaves_the_pool_cleanly_on_a_signal(endpoint, signal
         assert worker.returncode == 0, out[-3000:]
         assert "Traceback" not in out, out[-3000:]
         assert "remote-x" not in members()
+
+
+def test_several_suits_from_one_serial_hub_are_refused(run_cli, endpoint, tmp_path):
+    """One hub feeds suit0 only: --suits 3 made two suits that the pool and the viewer waited for in vain."""
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        result = run_cli("run", "--headless", "--duration", "2", "--suits", "3", "--source", f"serial:{os.ttyname(slave)}",
+                         "--listen", endpoint)
+    finally:
+        os.close(slave)
+        os.close(master)
+    _one_error_line(result, "one hub is one suit")
