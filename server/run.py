@@ -7,7 +7,9 @@ The main process listens on a Zenoh endpoint; every stage is a child process who
 connects to it (peers then mesh by gossip). Stages start in order: recorder, pose service and
 workers first, each announcing itself with a liveliness token; the source starts once it sees
 them, so that the first samples are not lost. Ctrl-C, SIGTERM or ``--duration`` stops the source
-first, lets the pipeline drain, then stops the rest; the recording is finished; exit code 0.
+first, lets the pipeline drain, then stops the rest; the recording is finished; exit code 0. A
+worker stage that dies is started again (WORKER_RESTARTS); another stage that fails ends the run
+with exit code 2 (a UserError, one line) or 1.
 """
 
 from __future__ import annotations
