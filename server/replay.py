@@ -149,9 +149,9 @@ class Replayer:
         filter_name: str | None = None,
         calibration: Any = None,
         parallel: bool | None = None,
+        root: str | None = None,
     ):
-        if speed < 0:
-            raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
+        check_speed(speed)
         self.session = session
         self.path = path
         self.recording: McapFile = open_recording(path)
@@ -171,8 +171,11 @@ class Replayer:
         if reestimate:
             from margsuit.server.reestimate import reestimator_for
 
+            if not any(_stream(channel.topic) == "imu" for channel in contents.channels.values()):
+                self.recording.close()
+                raise UserError(f"{path} holds no raw imu streams to re-estimate (replay it without --reestimate)")
             try:
-                self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel)
+                self.reestimator = reestimator_for(self.recording, filter_name, calibration, parallel, root)
             except BaseException:
                 self.recording.close()
                 raise
@@ -490,8 +493,11 @@ class Replayer:
                 payload = data[start:end]
                 if route.stream == "pose":
                     # source_ns is the wall time the newest sample went out: now, in a replay.
-                    pose = messages.decode(messages.Pose, payload)
-                    payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                    try:
+                        pose = messages.decode(messages.Pose, payload)
+                        payload = messages.encode(msgspec.structs.replace(pose, source_ns=time.time_ns()))
+                    except msgspec.DecodeError:
+                        pass  # not a pose: it goes out as it was recorded
                 route.publisher.put(payload)
                 sent += 1
         if ticks_at and ticks_at[0][0] < last:
@@ -606,7 +612,7 @@ class Replayer:
                     self.playing = False
                 elif command.action == "speed":
                     value = float(args.get("value", self.speed))
-                    if value < 0:
+                    if not value >= 0:
                         raise ValueError("negative speed")
                     self.speed = value
                 elif command.action == "loop":
@@ -652,6 +658,21 @@ def _run_frozen(replayer: Replayer, stop: threading.Event) -> None:
     replayer.run(stop)
 
 
+def check_speed(speed: float) -> None:
+    """UserError unless ``speed`` is 0 (as fast as possible) or positive (not NaN)."""
+    if not speed >= 0:
+        raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {speed})")
+
+
+def check_replayable(path: str, speed: float = 1.0) -> None:
+    """UserError unless ``path`` is a recording with messages to replay and ``speed`` a speed
+    (``run --source replay:`` checks this before any stage starts)."""
+    check_speed(speed)
+    with open_recording(path) as recording:
+        if recording.contents.message_count == 0 or recording.contents.start_time is None:
+            raise UserError(f"{path} holds no messages to replay")
+
+
 def suits_of(path: str) -> list[str]:
     """The suits a recording holds (from its channel topics)."""
     with open_recording(path) as recording:
@@ -673,6 +694,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--reestimate", action="store_true", help="compute orientations and poses from the raw imu again")
     parser.add_argument("--filter", dest="filter_name", default=None, help="filter for --reestimate (default: the recorded one)")
+    parser.add_argument("--root", choices=("feet", "fixed"), default=None,
+                        help="for --reestimate: the avatar's root by foot contact or standing over the origin (default: as recorded, else feet)")
     parser.add_argument("--headless", action="store_true", help="no browser viewer")
     parser.add_argument("--host", default="127.0.0.1", help="viewer HTTP host (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="viewer HTTP port (default 8080)")
@@ -684,8 +707,7 @@ def main(args: argparse.Namespace) -> int:
     path = args.file
     if not os.path.exists(path):
         raise UserError(f"recording {path} does not exist")
-    if args.speed < 0:
-        raise UserError(f"--speed must be 0 (as fast as possible) or positive (got {args.speed})")
+    check_speed(args.speed)
     if args.filter_name is not None:
         from margsuit.estimator import FILTER_NAMES
 
@@ -702,10 +724,11 @@ def main(args: argparse.Namespace) -> int:
             reestimate=args.reestimate,
             hold_at_end=not args.headless,
             filter_name=args.filter_name,
+            root=args.root,
         )
         with replayer:
-            log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
             try:
+                log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
                 if args.headless:
                     _run_frozen(replayer, stop)
                 else:
@@ -717,10 +740,14 @@ def main(args: argparse.Namespace) -> int:
             except KeyboardInterrupt:
                 stop.set()
             took = time.perf_counter() - replayer.started
+            how = f"stopped (Ctrl-C) at {replayer.position_ns * 1e-9:.1f} of {replayer.duration_s:.1f} s" if stop.is_set() else "finished"
             log.info(
-                "replay finished: %d messages published (%d had no subscriber) in %.2f s",
+                "replay %s: %d messages published (%d had no subscriber) in %.2f s",
+                how,
                 replayer.published,
                 replayer.unheard,
                 took,
             )
+            if replayer.recording.damaged:
+                log.warning("%d damaged chunk(s) of %s were skipped (see above)", len(replayer.recording.damaged), path)
     return 0

@@ -117,6 +117,7 @@ class RunConfig:
     speed: float = 1.0  # replay source only
     loop: bool = False  # replay source only
     priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/scheduling.py)
+    root: str = "feet"  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
 
     @property
     def suit_ids(self) -> list[str]:
@@ -240,12 +241,12 @@ def worker_stage(connect, listen, filter_name, index, stop, ready) -> None:
             token.undeclare()
 
 
-def pose_stage(connect, listen, calibrate, calibration_path, body_path, height_m, stop, ready) -> None:
+def pose_stage(connect, listen, calibrate, calibration_path, body_path, height_m, root, stop, ready) -> None:
     from margsuit.server.pose_service import PoseService
 
     body, calibration = load_body_and_calibration(body_path, height_m, calibration_path)
     with bus.open_session(connect=connect, listen=listen) as session, PoseService(
-        session, body, calibration, calibrate_at_start=calibrate, calibration_path=calibration_path
+        session, body, calibration, calibrate_at_start=calibrate, calibration_path=calibration_path, root=root
     ):
         token = _announce(session, "pose", ready)
         stop.wait()
@@ -374,7 +375,7 @@ class Pipeline:
         else:
             workers = c.workers
             self._spawn("pose", pose_stage, self.stop_rest, connect=connect, listen=listen, calibrate=c.calibrate,
-                        calibration_path=c.calibration, body_path=c.body, height_m=c.height_m)
+                        calibration_path=c.calibration, body_path=c.body, height_m=c.height_m, root=c.root)
             waiting.append("pose")
         for index in range(workers):
             self._spawn(f"worker{index}", worker_stage, self.stop_rest, connect=connect, listen=listen, filter_name=c.filter_name, index=index)
@@ -460,7 +461,9 @@ def validate(config: RunConfig) -> None:
 
         parse_mapping(config.mapping)
     if spec.kind == "replay":
-        _check_readable(spec.path)
+        from margsuit.server.replay import check_replayable
+
+        check_replayable(spec.path, config.speed)
     if spec.kind == "serial":
         from margsuit.server.serial_source import check_port
 
@@ -478,6 +481,10 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"--duration must be positive (got {config.duration_s})")
     from margsuit.skeleton.calibration import FLOWS
 
+    from margsuit.skeleton.posture import ROOTS
+
+    if config.root not in ROOTS:
+        raise UserError(f"--root must be {' or '.join(ROOTS)} (got {config.root!r})")
     if config.calibrate is not None and config.calibrate not in FLOWS:
         raise UserError(f"--calibrate must be {', '.join(FLOWS)} or none (got {config.calibrate!r})")
     from margsuit.estimator import FILTER_NAMES
@@ -486,6 +493,8 @@ def validate(config: RunConfig) -> None:
         raise UserError(f"unknown filter {config.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
     if config.record:
         _check_writable(config.record)
+        if spec.kind == "replay" and os.path.exists(config.record) and os.path.samefile(config.record, spec.path):
+            raise UserError(f"--record {config.record} is the recording being replayed: it would be overwritten; record to another file")
     if not 0.5 < config.height_m < 2.8:
         raise UserError(f"--height must be the wearer's height in metres (got {config.height_m})")
     if config.body:
@@ -509,6 +518,8 @@ def _check_readable(path: str) -> None:
 
 
 def _check_writable(path: str, what: str = "record to") -> None:
+    if os.path.isdir(path):
+        raise UserError(f"cannot {what} {path}: it is a folder; give a file name")
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise UserError(f"cannot {what} {path}: folder {directory} does not exist")
@@ -582,7 +593,9 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                 for number, handler in previous.items():
                     signal.signal(number, handler)
     if config.record:
-        log.info("recording finished: %s", config.record)
+        from margsuit.server.recorder import finished_message
+
+        log.log(*finished_message(config.record))
     return pipeline.exit_code
 
 
@@ -615,6 +628,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="replay source: loop")
     parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
                         help="stage scheduling: auto (real-time when the OS permits), realtime, normal (default auto)")
+    parser.add_argument("--root", default="feet", choices=("feet", "fixed"),
+                        help="the avatar's root: feet = walks by foot contact, fixed = stands over the origin (default feet)")
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -628,7 +643,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         headless=args.headless, duration_s=args.duration, host=args.host, port=args.port, connect=args.connect,
         listen=args.listen, seed=args.seed, filter_name=args.filter, calibrate=calibrate, speed=args.speed, loop=args.loop,
         calibration=args.calibration, body=args.body, height_m=args.height, mapping=args.mapping,
-        priority=args.priority,
+        priority=args.priority, root=args.root,
     )
 
 
