@@ -7,18 +7,22 @@ The main process listens on a Zenoh endpoint; every stage is a child process who
 connects to it (peers then mesh by gossip). Stages start in order: recorder, pose service and
 workers first, each announcing itself with a liveliness token; the source starts once it sees
 them, so that the first samples are not lost. Ctrl-C, SIGTERM or ``--duration`` stops the source
-first, lets the pipeline drain, then stops the rest; the recording is finished; exit code 0.
+first, lets the pipeline drain, then stops the rest; the recording is finished; exit code 0. A
+worker stage that dies is started again (WORKER_RESTARTS); another stage that fails ends the run
+with exit code 2 (a UserError, one line) or 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import logging
 import multiprocessing
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +39,8 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 STAGE_TOKENS = "margsuit/@pool/stage/*"
 DRAIN_S = 0.5
 FREEZE_AFTER_S = (2.0, 8.0)  # s after a stage starts, see _keep_collections_short  # after the source stops, time for the last samples to reach the pose and the file
+WORKER_RESTARTS = 5  # a worker stage that dies is started again this many times (a crash loop is not hidden)
+USER_ERROR_EXIT = 2  # a stage that stopped on a UserError exits with this (the command line's code for one)
 
 
 class SharedFlag:
@@ -125,8 +131,9 @@ def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop,
            policy: str = "normal") -> None:
     """Entry of every stage process: Ctrl-C and SIGTERM go to the parent, which stops us in order."""
     got = scheduling.apply(policy)  # before any thread is started, so that all of them inherit it
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # discards one held since the start
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # blocked by the parent for our start-up
     _keep_collections_short()
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
@@ -137,6 +144,10 @@ def _child(name: str, target: Callable[..., None], kwargs: dict[str, Any], stop,
         logging.getLogger(f"margsuit.{name}").warning("%s: asked for %s scheduling, runs at %s", name, policy, got)
     try:
         target(stop=stop, ready=ready, **kwargs)
+    except UserError as error:
+        # The user's mistake (a serial port that went away or cannot be opened): one line, no traceback.
+        print(f"margsuit run: error: {error}", file=sys.stderr, flush=True)
+        sys.exit(USER_ERROR_EXIT)
     except Exception:
         logging.getLogger(f"margsuit.{name}").exception("%s stopped on an error", name)
         raise
@@ -153,6 +164,31 @@ def _keep_collections_short() -> None:
         timer = threading.Timer(delay_s, gc.freeze)
         timer.daemon = True
         timer.start()
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _stop_signals_held_for_children():
+    """Processes started inside hold Ctrl-C and SIGTERM until ``_child`` ignores them.
+
+    A terminal's Ctrl-C (and ``timeout``, a service manager) signals the whole process group; a
+    stage still importing when it came died with a KeyboardInterrupt traceback (or silently, on
+    SIGTERM). The signal mask of this thread is inherited through the spawn's fork and exec: the
+    stage starts with them blocked, so they wait, and ``_child`` discards them. Only this thread
+    blocks them meanwhile: a signal for this process is taken by one of its other threads and
+    its Python handler still runs. Multiprocessing's resource tracker, started with the first
+    process, unblocks them when it has started: it is started first, outside.
+    """
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _announce(session, name: str, ready):
@@ -301,6 +337,9 @@ class Pipeline:
         self.stop_source = SharedFlag(self.context)
         self.stop_rest = SharedFlag(self.context)
         self.processes: dict[str, multiprocessing.Process] = {}
+        self._stages: dict[str, tuple] = {}  # name -> (target, stop flag, kwargs), to start it again
+        self.restarts: dict[str, int] = {}  # worker stage -> times started again
+        self.exit_code = 0  # of the run: USER_ERROR_EXIT or 1 once a stage other than a worker failed
         self.policy = scheduling.resolve(config.priority, samples_per_s=config.suits * len(SEGMENTS) * config.rate_hz)
 
     def _spawn(self, name: str, target, stop, **kwargs) -> multiprocessing.Process:
@@ -309,9 +348,11 @@ class Pipeline:
             target=_child, args=(name, target, kwargs, stop, ready, self.verbose, self.policy), name=f"margsuit-{name}",
             daemon=False
         )
-        process.start()
+        with _stop_signals_held_for_children():
+            process.start()
         process.ready = ready  # type: ignore[attr-defined]
         self.processes[name] = process
+        self._stages[name] = (target, stop, kwargs)
         return process
 
     def start(self) -> None:
@@ -354,13 +395,29 @@ class Pipeline:
             if process.exitcode is not None and name not in reported:
                 reported.add(name)
                 if name.startswith("worker"):
-                    log.warning("%s (pid %s) died with exit code %s; the other workers take over its segments",
-                                name, process.pid, process.exitcode)
+                    self._worker_died(name, process, reported)
                 elif name == "source" and process.exitcode == 0:
                     return "the source finished"
                 else:
+                    self.exit_code = USER_ERROR_EXIT if process.exitcode == USER_ERROR_EXIT else 1
                     return f"the {name} stage stopped (exit code {process.exitcode})"
         return None
+
+    def _worker_died(self, name: str, process, reported: set[str]) -> None:
+        """Start a dead worker again: meanwhile the pool's other workers (if any) run its segments."""
+        how = f"was killed by signal {-process.exitcode}" if process.exitcode < 0 else f"exited with code {process.exitcode}"
+        others = [n for n, p in self.processes.items() if n.startswith("worker") and n != name and p.exitcode is None]
+        meanwhile = "the other workers run its segments meanwhile" if others else "no other worker here runs its segments meanwhile"
+        count = self.restarts.get(name, 0)
+        if count >= WORKER_RESTARTS or self.stop_rest.is_set():
+            log.error("%s (pid %s) %s; started %d times already, not again%s", name, process.pid, how, count + 1,
+                      "" if others else ": no orientations or poses until a `margsuit worker --connect` joins")
+            return
+        self.restarts[name] = count + 1
+        log.warning("%s (pid %s) %s; starting it again (%s)", name, process.pid, how, meanwhile)
+        target, stop, kwargs = self._stages[name]
+        self._spawn(name, target, stop, **kwargs)
+        reported.discard(name)
 
     def stop(self) -> None:
         self.stop_source.set()
@@ -407,8 +464,15 @@ def validate(config: RunConfig) -> None:
         from margsuit.server.replay import check_replayable
 
         check_replayable(spec.path, config.speed)
+    if spec.kind == "serial":
+        from margsuit.server.serial_source import check_port
+
+        check_port(spec.port)
     if config.suits < 1:
         raise UserError(f"--suits must be at least 1 (got {config.suits})")
+    if spec.kind == "serial" and config.suits != 1:
+        # One hub is one suit (suit0): the others would be waited for, shown empty and never fed.
+        raise UserError(f"--suits {config.suits} with a serial source: one hub is one suit; --suits is for the simulator")
     if config.workers < 0:
         raise UserError(f"--workers must be 0 (remote workers only) or more (got {config.workers})")
     if not config.rate_hz > 0:
@@ -478,7 +542,10 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
     """Run the live pipeline until Ctrl-C, SIGTERM or the duration; returns the exit code."""
     validate(config)
     stop = threading.Event()
-    previous_term = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # Ctrl-C sets the flag too rather than raising KeyboardInterrupt: raised inside a stage's
+    # start it cut the data the stage reads (EOFError traceback), and a second Ctrl-C during the
+    # drain would have cut the orderly stop short.
+    previous = {number: signal.signal(number, lambda *_: stop.set()) for number in STOP_SIGNALS}
     with bus.open_session(connect=config.connect, listen=[config.listen]) as session, \
             bus.watch_connections(session, config.connect, log):
         pipeline = Pipeline(config, config.listen, verbose)
@@ -499,11 +566,14 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                 on_started(pipeline)
             # --duration counts from the first samples, not from the processes' start-up.
             source_ready = pipeline.processes["source"].ready
-            while not stop.is_set() and not source_ready.wait(0.1) and not pipeline.check(set()):
-                pass
-            deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
             reported: set[str] = set()
-            while not stop.is_set():
+            reason = None
+            while not stop.is_set() and not source_ready.wait(0.1) and not (reason := pipeline.check(reported)):
+                pass
+            if reason:
+                log.info("stopping: %s", reason)
+            deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
+            while not stop.is_set() and not reason:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 reason = pipeline.check(reported)
@@ -520,12 +590,13 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
             finally:
                 if viewer is not None:
                     viewer.__exit__(None, None, None)
-                signal.signal(signal.SIGTERM, previous_term)
+                for number, handler in previous.items():
+                    signal.signal(number, handler)
     if config.record:
         from margsuit.server.recorder import finished_message
 
         log.log(*finished_message(config.record))
-    return 0
+    return pipeline.exit_code
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

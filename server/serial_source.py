@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import stat
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -31,6 +32,8 @@ READ_TIMEOUT_S = 0.05  # s, longest a read blocks, so that stop and status are c
 BACKOFF_START_S = 0.1  # s, first wait before reopening a lost port
 BACKOFF_MAX_S = 2.0  # s, longest wait between reopen attempts
 HUB_RESET_US = 1_000_000  # us: hub time going back more than this is a hub restart
+DAMAGE_LOG_S = 5.0  # s, link damage is logged when first seen, then at most this often (status has it at 2 Hz)
+NO_DATA_S = 3.0  # s of an open port without a byte before the log says so
 
 
 @dataclass
@@ -140,6 +143,25 @@ class HubDecoder:
         out.append(DecodedSample(index, segment, sample, dropped))
 
 
+def check_port(port: str) -> None:
+    """UserError unless ``port`` is a character device this user may read and write.
+
+    Checked without opening it: opening a pseudo-terminal tells an emulator that its reader is
+    there, and it would start streaming before the run reads.
+    """
+    try:
+        mode = os.stat(port).st_mode
+    except FileNotFoundError:
+        raise UserError(f"serial port {port} does not exist (is the hub plugged in? try `margsuit emulate pty`)") from None
+    except OSError as error:
+        raise UserError(f"cannot open serial port {port}: {error.strerror}") from None
+    if not stat.S_ISCHR(mode):
+        raise UserError(f"{port} is not a serial port (not a character device)")
+    if not os.access(port, os.R_OK | os.W_OK):
+        raise UserError(f"cannot open serial port {port}: permission denied (is this user in the port's group, "
+                        f"e.g. dialout?)")
+
+
 @dataclass
 class SerialReader:
     """Bytes from a serial port, surviving unplug and replug; ``events`` collects what happened."""
@@ -153,12 +175,11 @@ class SerialReader:
 
     def open_first(self) -> serial.Serial:
         """Open the port once; UserError when it does not exist or cannot be opened."""
-        if not os.path.exists(self.port):
-            raise UserError(f"serial port {self.port} does not exist (is the hub plugged in? try `margsuit emulate pty`)")
+        check_port(self.port)
         try:
             return self._open()
-        except (serial.SerialException, OSError) as error:
-            raise UserError(f"cannot open serial port {self.port}: {error}") from None
+        except (serial.SerialException, OSError, ValueError, OverflowError) as error:
+            raise UserError(f"cannot open serial port {self.port} at {self.baud} baud: {error}") from None
 
     def _open(self) -> serial.Serial:
         # exclusive: a second reader on the same port would steal bytes from this one
@@ -173,7 +194,7 @@ class SerialReader:
             if port is None:
                 try:
                     port = self._open()
-                except (serial.SerialException, OSError, ValueError):
+                except (serial.SerialException, OSError, ValueError, OverflowError):
                     if self.stop.wait(backoff):
                         return
                     backoff = min(2 * backoff, BACKOFF_MAX_S)
@@ -237,6 +258,11 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
     decoder = HubDecoder(mapping)
     reported_unmapped: set[int] = set()
     reported_counters = dataclasses.replace(parser.counters)
+    logged_counters = dataclasses.replace(parser.counters)  # what the log has told of the link damage
+    next_damage_log = 0.0
+    opened_at = time.monotonic()
+    received_bytes = 0
+    said_no_data = False
     encode = messages.encode
     health = channels.health
     try:
@@ -248,6 +274,7 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
             if data is None:
                 parser = StreamParser(counters=parser.counters)  # drop the torn tail
             elif data:
+                received_bytes += len(data)
                 now = time.monotonic()
                 for decoded in decoder.decode(parser.feed(data)):
                     publisher_of[decoded.index].put(encode(decoded.sample))
@@ -264,9 +291,24 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
                 if damage:
                     events.append(damage)
                 reported_counters = dataclasses.replace(parser.counters)
+                if now >= next_damage_log:
+                    # The status carries it; a headless run's user reads the log (a wrong baud rate is only garbage).
+                    damage = _damage_since(logged_counters, parser.counters)
+                    if damage:
+                        decoded = parser.counters.records - logged_counters.records
+                        log.warning("%s: %s%s", spec.port, damage, "" if decoded else
+                                    f"; nothing valid decoded: is the hub sending at {spec.baud} baud, the margsuit protocol?")
+                        logged_counters = dataclasses.replace(parser.counters)
+                        next_damage_log = now + DAMAGE_LOG_S
+                if not received_bytes and not said_no_data and now - opened_at >= NO_DATA_S and reader.connected:
+                    said_no_data = True
+                    log.warning("%s: no data received in %.0f s since it was opened (is the hub on and sending?)",
+                                spec.port, now - opened_at)
                 for index in decoder.unmapped.keys() - reported_unmapped:
                     reported_unmapped.add(index)
                     events.append(f"hub index {index} is not mapped to a segment: its samples are ignored")
+                    log.warning("%s: hub index %d is not mapped to a segment: its samples are ignored (see --mapping)",
+                                spec.port, index)
                 publish_status(channels, source, events, now=now)
                 events.clear()
     finally:
