@@ -404,13 +404,15 @@ def _still_mean(q_E_S: np.ndarray, gyr: np.ndarray | None, pose: str) -> tuple[n
         rate = np.mean(speed, axis=0)
         moving |= present & (rate > STILL_RATE)
     if np.any(moving):
+        # Without gyroscope samples only the turn is known: no rate is claimed.
         names = ", ".join(
-            f"{SEGMENTS[index]} ({math.degrees(spread[index]):.0f} deg, {math.degrees(rate[index]):.0f} deg/s)"
+            f"{SEGMENTS[index]} ({math.degrees(spread[index]):.0f} deg"
+            + (f", {math.degrees(rate[index]):.0f} deg/s)" if gyr is not None else ")")
             for index in np.flatnonzero(moving)
         )
+        limits = f"under {math.degrees(STILL_ANGLE):.0f} deg" + (f" and {math.degrees(STILL_RATE):.0f} deg/s" if gyr is not None else "")
         raise CalibrationError(
             f"calibration refused: the wearer was moving during the {pose}: {names}; "
-            f"hold the {pose} still (under {math.degrees(STILL_ANGLE):.0f} deg and "
-            f"{math.degrees(STILL_RATE):.0f} deg/s) and try again"
+            f"hold the {pose} still ({limits}) and try again"
         )
     return mean, present

@@ -201,6 +201,8 @@ def test_moving_wearer_is_refused_by_orientation_spread():
     with pytest.raises(CalibrationError, match="moving.*forearm_r") as caught:
         calibrate(q_E_S, "npose")
     assert "upper_arm_r" not in str(caught.value)
+    # Without gyroscope samples the message names the turn from the mean only (17 of 34 deg), claiming no rate.
+    assert "forearm_r (17 deg)" in str(caught.value) and "deg/s" not in str(caught.value)
 
 
 def test_moving_wearer_is_refused_by_the_gyroscope():
@@ -209,7 +211,7 @@ def test_moving_wearer_is_refused_by_the_gyroscope():
     gyr = rng.normal(scale=0.01, size=(SAMPLES, 15, 3))
     assert calibrate(q_E_S, "npose", gyr=gyr).calibrated.all()
     gyr[:, INDEX["head"], 2] = 1.0  # rad/s: turning the head, orientation output lagging
-    with pytest.raises(CalibrationError, match="moving.*head"):
+    with pytest.raises(CalibrationError, match=r"moving.*head \(\d+ deg, 57 deg/s\)"):
         calibrate(q_E_S, "npose", gyr=gyr)
 
 
