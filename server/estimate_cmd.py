@@ -2,29 +2,38 @@
 
 Reads ``time_s,gx,gy,gz,ax,ay,az,mx,my,mz`` (header row; mag columns may be empty, then the row
 is 6-axis) and writes ``time_s,qw,qx,qy,qz`` (q_E_S), one row per input row; rows with NaN or
-empty gyro/accelerometer give NaN. The sample intervals come from ``time_s``.
+empty gyro/accelerometer give NaN. The sample intervals come from ``time_s``. A progress bar
+shows on a terminal; the output is written under ``OUT.csv.partial`` (opened before the filter
+runs, so an unwritable output fails at once) and renamed into place at the end: a failed or
+interrupted run (Ctrl-C: exit 130) leaves no partial file and an existing OUT.csv untouched.
 """
 
 from __future__ import annotations
 
 import argparse
+import array
 import csv
 import math
+import os
+import sys
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
-from margsuit.estimator import DEFAULT_FILTER, FILTER_NAMES, estimate_recording
+from margsuit.estimator import DEFAULT_FILTER, FILTER_NAMES, make_bank
 from margsuit.errors import UserError
 
 INPUT_COLUMNS = ("time_s", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz")
 OUTPUT_COLUMNS = ("time_s", "qw", "qx", "qy", "qz")
+PARTIAL_SUFFIX = ".partial"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", type=Path, metavar="IN.csv", help="time_s,gx,gy,gz,ax,ay,az,mx,my,mz (rad/s, m/s^2, uT)")
     parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.csv", help="time_s,qw,qx,qy,qz")
     parser.add_argument("--filter", default=DEFAULT_FILTER, choices=FILTER_NAMES, help=f"filter (default {DEFAULT_FILTER})")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def read_samples(path: Path) -> np.ndarray:
@@ -33,7 +42,8 @@ def read_samples(path: Path) -> np.ndarray:
         handle = open(path, newline="", encoding="utf-8")
     except OSError as error:
         raise UserError(f"cannot read {path}: {error.strerror}") from None
-    rows = []
+    rows = array.array("d")  # flat, 8 bytes a value (a list of float lists took ~6x the file size)
+    last_time = -math.inf
     with handle:
         reader = csv.reader(handle)
         try:
@@ -63,31 +73,96 @@ def read_samples(path: Path) -> np.ndarray:
                         raise UserError(f"{path}, line {line}: {name} is {cell!r}, not a number") from None
                 if not math.isfinite(values[0]):
                     raise UserError(f"{path}, line {line}: time_s is {cells[0].strip()!r}, not a finite time")
-                if rows and values[0] < rows[-1][0]:
-                    raise UserError(f"{path}, line {line}: time_s {values[0]} goes back from {rows[-1][0]}")
-                rows.append(values)
+                if values[0] < last_time:
+                    raise UserError(f"{path}, line {line}: time_s {values[0]} goes back from {last_time}")
+                last_time = values[0]
+                rows.extend(values)
         except csv.Error as error:
             raise UserError(f"{path}, line {reader.line_num}: {error}") from None
         except UnicodeDecodeError:
             raise UserError(f"{path} is not a UTF-8 text file") from None
-    return np.array(rows, dtype=float).reshape(-1, len(INPUT_COLUMNS))
+    return np.frombuffer(rows, dtype=float).reshape(-1, len(INPUT_COLUMNS))
 
 
-def write_orientations(path: Path, time_s: np.ndarray, q: np.ndarray) -> None:
+def check_output(input_path: Path, output: Path) -> None:
+    """UserError when OUT.csv would overwrite IN.csv or cannot be a file."""
+    same = output.resolve() == input_path.resolve()
+    if not same and output.exists() and input_path.exists():
+        try:
+            same = os.path.samefile(output, input_path)
+        except OSError:
+            pass
+    if same:
+        raise UserError(f"-o {output} is the input file; give another name (it would overwrite the recording)")
+    if output.is_dir():
+        raise UserError(f"cannot write {output}: it is a folder; give a file name")
+
+
+def open_partial(output: Path) -> IO[str]:
+    partial = output.with_name(output.name + PARTIAL_SUFFIX)
     try:
-        with open(path, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(OUTPUT_COLUMNS)
-            for t, row in zip(time_s, q):
-                writer.writerow([repr(float(t)), *(repr(float(v)) if np.isfinite(v) else "nan" for v in row)])
+        return open(partial, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed by main()
     except OSError as error:
-        raise UserError(f"cannot write {path}: {error.strerror}") from None
+        raise UserError(f"cannot write {output}: {error.strerror}") from None
+
+
+def estimate_rows(name: str, samples: np.ndarray, show_progress: bool | None = None) -> np.ndarray:
+    """q_E_S (N, 4) of every row, as ``estimate_recording`` gives it, with a progress bar."""
+    from tqdm import tqdm
+
+    count = samples.shape[0]
+    time_s = samples[:, 0]
+    dt = np.diff(time_s, prepend=time_s[:1]) if count else np.zeros(0)
+    mag = samples[:, 7:10]
+    mag_valid = np.isfinite(mag).all(axis=1)
+    bank = make_bank(name, 1)
+    q = np.full((count, 4), np.nan)
+    index = np.zeros(1, dtype=np.intp)
+    disable = True if show_progress is False else None  # None: shown only on a terminal
+    with tqdm(total=count, unit=" rows", desc=f"estimate {name}", disable=disable, mininterval=0.5) as bar:
+        step = max(1, min(10000, count // 100))
+        for i in range(count):
+            q[i : i + 1] = bank.update(
+                index, samples[i : i + 1, 1:4], samples[i : i + 1, 4:7], mag[i : i + 1], dt[i : i + 1], mag_valid[i : i + 1]
+            )[0]
+            if (i + 1) % step == 0:
+                bar.update(step)
+        bar.update(count - bar.n)
+    return q
+
+
+def write_orientations(handle: IO[str], time_s: np.ndarray, q: np.ndarray) -> None:
+    writer = csv.writer(handle)
+    writer.writerow(OUTPUT_COLUMNS)
+    for t, row in zip(time_s, q):
+        writer.writerow([repr(float(t)), *(repr(float(v)) if np.isfinite(v) else "nan" for v in row)])
 
 
 def main(args: argparse.Namespace) -> int:
+    check_output(args.input, args.output)
     samples = read_samples(args.input)
-    time_s = samples[:, 0]
-    mag = samples[:, 7:10]
-    result = estimate_recording(args.filter, time_s, samples[:, 1:4], samples[:, 4:7], mag)
-    write_orientations(args.output, time_s, result.q)
+    handle = open_partial(args.output)
+    partial = Path(handle.name)
+    done = False
+    try:
+        q = estimate_rows(args.filter, samples, False if args.no_progress else None)
+        try:
+            write_orientations(handle, samples[:, 0], q)
+            handle.close()
+            os.replace(partial, args.output)
+        except OSError as error:
+            raise UserError(f"cannot write {args.output}: {error.strerror}") from None
+        done = True
+    except KeyboardInterrupt:
+        print(f"margsuit estimate: interrupted: {args.output} was not written", file=sys.stderr)
+        return 130
+    finally:
+        if not done:
+            handle.close()
+            try:
+                os.remove(partial)
+            except OSError:
+                pass
+    note = f" ({args.input} has only the header)" if len(samples) == 0 else ""
+    print(f"wrote {len(samples)} rows to {args.output} (filter {args.filter}){note}")
     return 0

@@ -99,3 +99,107 @@ def test_wrong_header_and_missing_file_are_user_errors(tmp_path):
     assert done.returncode == 2 and "line 1: header" in done.stderr
     done = run_cli(tmp_path / "missing.csv", "-o", tmp_path / "out.csv")
     assert done.returncode == 2 and "cannot read" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_output_that_is_the_input_is_refused_and_the_recording_kept(tmp_path):
+    write_motion(tmp_path / "in.csv", count=50)
+    before = (tmp_path / "in.csv").read_bytes()
+    (tmp_path / "link.csv").symlink_to(tmp_path / "in.csv")
+    for output in (tmp_path / "in.csv", tmp_path / "sub" / ".." / "in.csv", tmp_path / "link.csv"):
+        (tmp_path / "sub").mkdir(exist_ok=True)
+        done = run_cli(tmp_path / "in.csv", "-o", output)
+        assert done.returncode == 2, done.stderr
+        assert "is the input file" in done.stderr and "Traceback" not in done.stderr
+        assert (tmp_path / "in.csv").read_bytes() == before
+
+
+def test_success_says_what_was_written_and_leaves_no_partial_file(tmp_path):
+    write_motion(tmp_path / "in.csv", count=40)
+    done = run_cli(tmp_path / "in.csv", "-o", tmp_path / "out.csv", "--filter", "marins-paper")
+    assert done.returncode == 0, done.stderr
+    assert f"wrote 40 rows to {tmp_path / 'out.csv'} (filter marins-paper)" in done.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "out.csv"]
+    (tmp_path / "head.csv").write_text(HEADER + "\n")
+    done = run_cli(tmp_path / "head.csv", "-o", tmp_path / "out.csv")
+    assert done.returncode == 0 and "wrote 0 rows" in done.stdout and "only the header" in done.stdout
+    assert (tmp_path / "out.csv").read_text().splitlines() == ["time_s,qw,qx,qy,qz"]
+
+
+def test_output_in_a_missing_folder_or_a_folder_is_a_user_error(tmp_path):
+    write_motion(tmp_path / "in.csv", count=20)
+    done = run_cli(tmp_path / "in.csv", "-o", tmp_path / "missing" / "out.csv")
+    assert done.returncode == 2 and "cannot write" in done.stderr and "No such file" in done.stderr
+    done = run_cli(tmp_path / "in.csv", "-o", tmp_path)
+    assert done.returncode == 2 and "is a folder" in done.stderr and "Traceback" not in done.stderr
+
+
+def run_on_terminal(args, until=None, interrupt=False):
+    """The command with stdout/stderr on a pseudo terminal (as a user runs it); its output and exit code.
+
+    ``interrupt``: send Ctrl-C (SIGINT) once ``until`` shows up in the output."""
+    import fcntl
+    import os
+    import pty
+    import select
+    import signal
+    import struct
+    import termios
+
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a fresh pty is 0 columns wide
+    process = subprocess.Popen(
+        [sys.executable, "-m", "margsuit", "estimate", *map(str, args)], stdin=follower, stdout=follower, stderr=follower, close_fds=True
+    )
+    os.close(follower)
+    output = b""
+    sent = False
+    while True:
+        ready, _, _ = select.select([leader], [], [], 120)
+        assert ready, output
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # EIO: the process closed the terminal
+            break
+        if not chunk:
+            break
+        output += chunk
+        if interrupt and not sent and until is not None and until.encode() in output:
+            process.send_signal(signal.SIGINT)
+            sent = True
+    os.close(leader)
+    return output.decode(errors="replace"), process.wait(timeout=60)
+
+
+def test_progress_bar_on_a_terminal(tmp_path):
+    write_motion(tmp_path / "in.csv", count=3000)
+    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"])
+    assert code == 0, output
+    assert "estimate marins" in output and "3000/3000" in output
+    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv", "--no-progress"])
+    assert code == 0 and "3000/3000" not in output and "wrote 3000 rows" in output
+
+
+def test_ctrl_c_says_so_exits_130_and_keeps_the_previous_output(tmp_path):
+    write_motion(tmp_path / "in.csv", count=200000)
+    (tmp_path / "out.csv").write_text("previous\n")
+    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"], until="rows/s", interrupt=True)
+    assert code == 130, output
+    assert "interrupted" in output and "Traceback" not in output
+    assert (tmp_path / "out.csv").read_text() == "previous\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "out.csv"]
+
+
+def test_reading_a_long_file_takes_about_the_memory_of_its_numbers(tmp_path):
+    import tracemalloc
+
+    from margsuit.server.estimate_cmd import read_samples
+
+    write_motion(tmp_path / "in.csv", count=50000)
+    tracemalloc.start()
+    try:
+        samples = read_samples(tmp_path / "in.csv")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert samples.shape == (50000, 10)
+    assert peak < 2.5 * samples.nbytes, (peak, samples.nbytes)
