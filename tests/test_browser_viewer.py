@@ -247,9 +247,11 @@ def test_the_camera_follows_a_walking_avatar_unless_told_not_to(browser):
                 start = np.array(page.evaluate(PROJECT, "/walker/pelvis"))
                 floor = np.array(page.evaluate(PROJECT, "/floor"))
                 walk_to(2.0)
-                # Followed: the avatar stays where it was on screen while the floor slides under it.
+                # Followed: the avatar stays where it was on screen; the floor went along in whole
+                # sections (1 m), so its lines stayed put on the ground and slid by on screen.
                 assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/walker/pelvis")) - start) < 15.0
-                assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/floor")) - floor) > 50.0
+                assert np.allclose(viewer._floor.position, (2.0, 0.0, 0.0)), viewer._floor.position
+                assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/floor")) - floor) < 15.0
                 page.get_by_label("Follow avatars").uncheck()
                 wait_until(lambda: not viewer._follow_box.value, 5.0, "follow off on the server")
                 held = np.array(page.evaluate(PROJECT, "/walker/pelvis"))

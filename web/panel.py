@@ -57,6 +57,23 @@ def workers_markdown(workers: dict[str, Status]) -> str:
     return "\n".join(lines) if lines else "_no worker status_"
 
 
+def calibration_markdown(what: str, answers: dict, sent_s: float, deadline_s: float, now_s: float) -> str:
+    """The outcome of a calibrate or heading reset sent at ``sent_s`` (monotonic s), one line per
+    suit. ``answers``: suit -> (newest CalibrationRecord or None, its arrival, monotonic s)."""
+    lines = [f"{what} sent {now_s - sent_s:.0f} s ago"]
+    for suit, (record, received_s) in answers.items():
+        if record is not None and received_s >= sent_s:
+            lines.append(f"- {suit}: **done** ({record.method}), {now_s - received_s:.0f} s ago")
+        elif now_s < deadline_s:
+            lines.append(f"- {suit}: waiting for the pose service…" + (" (hold still)" if what.startswith("calibrate") else ""))
+        else:
+            lines.append(
+                f"- {suit}: **not calibrated**: no answer within {deadline_s - sent_s:.0f} s "
+                "(refused, e.g. the wearer moved, or no pose service; see the server log)"
+            )
+    return "\n".join(lines)
+
+
 def record_markdown(state: RecordState | None) -> str:
     """What the recorder does, with the file name."""
     if state is None:

@@ -14,6 +14,7 @@ import dataclasses
 import io
 import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -27,6 +28,7 @@ import zenoh
 from margsuit.estimator import quaternion
 from margsuit.server import bus, messages
 from margsuit.server.errors import UserError
+from margsuit.server.pose_service import CALIBRATION_WINDOW_S, SECOND_POSE_TIMEOUT_S
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 from margsuit.web import panel, shapes
@@ -46,6 +48,10 @@ PANEL_HZ = 2.0  # panel text refresh, Hz
 FOLLOW_HZ = 10.0  # camera follow of walking avatars, Hz
 FOLLOW_STEP_M = 0.01  # the camera moves once the avatars have moved this far
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")
+FLOOR_LENGTH_M = 8.0  # along x; the floor moves with the avatars in whole sections (1 m), so they never walk off it
+FLOOR_SECTION_M = 1.0
+ANSWER_SLACK_S = 3.0  # s beyond the pose service's own windows before a command counts as unanswered
+RECORD_ANSWER_S = 3.0  # s a record_start/stop waits for the recorder's RecordState
 
 
 @dataclasses.dataclass
@@ -67,6 +73,19 @@ class _SuitView:
     status_received_s: float = 0.0
     workers: dict[str, messages.Status] = dataclasses.field(default_factory=dict)
     silent: frozenset[str] = frozenset()
+    calibration: messages.CalibrationRecord | None = None  # newest from the pose service
+    calibration_received_s: float = 0.0  # time.monotonic() of its arrival
+
+
+@dataclasses.dataclass
+class _Pending:
+    """A command that waits for its answer on the bus (calibration record, record state)."""
+
+    what: str  # for the panel: "calibrate (N-pose)", "heading reset", "record_start", ...
+    suits: list[str]
+    sent_s: float  # time.monotonic()
+    deadline_s: float
+    path: str = ""  # record_start: the file asked for
 
 
 class _Traces:
@@ -155,6 +174,11 @@ class Viewer:
         self._traces = _Traces(capacity=4000)
         self._countdown: threading.Thread | None = None
         self._followed: np.ndarray | None = None  # the avatars' floor centre (x, y, 0) the cameras look over
+        self._floor: viser.SceneNodeHandle | None = None
+        self._calibration_pending: _Pending | None = None
+        self._record_pending: _Pending | None = None
+        self._record_notice = ""  # a local message (no file name, no recorder) shown until the next click
+        self._record_state_received_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -241,13 +265,13 @@ class Viewer:
         server = self.server
         server.scene.set_up_direction("+z")
         width = max(6.0, SUIT_SPACING * len(self._suits) + 4.0)
-        server.scene.add_grid(
+        self._floor = server.scene.add_grid(
             "/floor",
-            width=6.0,
+            width=FLOOR_LENGTH_M,
             height=width,
             plane="xy",
             cell_size=0.25,
-            section_size=1.0,
+            section_size=FLOOR_SECTION_M,
             shadow_opacity=0.2 if self.shadows else 0.0,
         )
         joint_vertices, joint_faces = shapes.sphere_mesh(0.013 * self.body_height)
@@ -293,6 +317,7 @@ class Viewer:
                     self._render_panel()
                 if now >= next_follow:
                     next_follow = now + 1.0 / FOLLOW_HZ
+                    self._move_floor()
                     self._follow()
             except Exception:  # keep the viewer alive; a bad frame must not end it
                 self.render_errors += 1
@@ -380,6 +405,16 @@ class Viewer:
                     client.camera.look_at = look_at
                     client.camera.up_direction = (0.0, 0.0, 1.0)
 
+    def _move_floor(self) -> None:
+        """Keep the floor under walking avatars: its centre on the section (1 m) nearest to theirs,
+        so its lines stay where they were on the ground and only its edges move."""
+        if self._floor is None:
+            return
+        centre = np.round(self._centre()[:2] / FLOOR_SECTION_M) * FLOOR_SECTION_M
+        current = np.asarray(self._floor.position, dtype=float)[:2]
+        if not np.allclose(current, centre):
+            self._floor.position = (float(centre[0]), float(centre[1]), 0.0)
+
     def _follow(self) -> None:
         """Avatars that walk (root by foot contact) carry the cameras along: each camera keeps
         its user's orbit (direction and distance) around the avatars' centre. Off: "Follow avatars"."""
@@ -422,7 +457,7 @@ class Viewer:
             self._heading_button = gui.add_button("Heading reset")
             self._calibrate_text = gui.add_markdown("")
         self._calibrate_button.on_click(lambda event: self._start_calibration())
-        self._heading_button.on_click(lambda event: self._send_to_suits("heading_reset", {}))
+        self._heading_button.on_click(lambda event: self._heading_reset())
 
         with gui.add_folder("Record"):
             self._record_path = gui.add_text("File", initial_value="session.mcap")
@@ -517,7 +552,8 @@ class Viewer:
         self._workers_text.content = panel.workers_markdown(workers)
         for other, segment in recolor:
             other.shapes[segment].color = self._segment_color(other, segment)
-        self._record_text.content = panel.record_markdown(record)
+        self._render_calibration(now)
+        self._record_text.content = self._record_markdown(record, now)
         self._record_button.label = "Stop recording" if record is not None and record.recording else "Start recording"
         if replay is not None:
             if not self._replay_shown:
@@ -529,6 +565,16 @@ class Viewer:
             self._loop_box.value = replay.loop
             self._speed_choice.value = "max" if replay.speed == 0 else _closest_speed(replay.speed)
             self._replay_text.content = panel.replay_markdown(replay)
+
+    def _render_calibration(self, now: float) -> None:
+        """What became of the last calibrate / heading reset: per suit, answered, waiting or not answered."""
+        pending = self._calibration_pending
+        countdown = self._countdown
+        if pending is None or (countdown is not None and countdown.is_alive() and countdown is not threading.current_thread()):
+            return  # the countdown owns the text until it has sent
+        with self._lock:
+            answers = {suit: (self._suits[suit].calibration, self._suits[suit].calibration_received_s) for suit in pending.suits}
+        self._calibrate_text.content = panel.calibration_markdown(pending.what, answers, pending.sent_s, pending.deadline_s, now)
 
     def _render_plots(self) -> None:
         traces = self._traces
@@ -560,6 +606,7 @@ class Viewer:
         for name in self.suit_names:
             self._subscribers.append(declare(bus.pose_key(name), self._pose_callback(name)))
             self._subscribers.append(declare(bus.status_key(name), self._status_callback(name)))
+            self._subscribers.append(declare(bus.calibration_key(name), self._calibration_callback(name)))
         self._subscribers.append(declare(bus.control_key("record"), self._on_record_state))
         self._subscribers.append(declare(bus.control_key("replay"), self._on_replay_state))
         for key in [bus.command_key(name) for name in self.suit_names] + [bus.control_key("command")]:
@@ -608,11 +655,24 @@ class Viewer:
 
         return on_status
 
+    def _calibration_callback(self, suit: str):
+        view = self._suits[suit]
+
+        def on_calibration(sample: zenoh.Sample) -> None:
+            record = self._decode(messages.CalibrationRecord, sample)
+            if record is not None:
+                with self._lock:
+                    view.calibration = record
+                    view.calibration_received_s = time.monotonic()
+
+        return on_calibration
+
     def _on_record_state(self, sample: zenoh.Sample) -> None:
         state = self._decode(messages.RecordState, sample)
         if state is not None:
             with self._lock:
                 self._record_state = state
+                self._record_state_received_s = time.monotonic()
 
     def _on_replay_state(self, sample: zenoh.Sample) -> None:
         state = self._decode(messages.ReplayState, sample)
@@ -677,10 +737,19 @@ class Viewer:
         log.info("viewer: %s %s on %s", action, command.args, key)
         return command
 
-    def _send_to_suits(self, action: str, args: dict) -> None:
+    def _send_to_suits(self, action: str, args: dict) -> list[str]:
         suits = self.suit_names if self._calibrate_all.value else [self._suit_choice.value]
         for suit in suits:
             self.send(bus.command_key(suit), action, args)
+        return suits
+
+    def _heading_reset(self) -> None:
+        if self._countdown is not None and self._countdown.is_alive():
+            return  # the panel shows the countdown; its calibration will replace the heading anyway
+        suits = self._send_to_suits("heading_reset", {})
+        now = time.monotonic()
+        self._calibration_pending = _Pending("heading reset", suits, now, now + ANSWER_SLACK_S)
+        self._render_calibration(now)
 
     def _start_calibration(self) -> None:
         """Count down in the panel, then send calibrate with the chosen pose."""
@@ -701,22 +770,59 @@ class Viewer:
                 if self._stop.wait(step):
                     return
                 remaining -= step
-            self._send_to_suits("calibrate", {"pose": pose})
-            self._calibrate_text.content = f"calibrate ({label}) sent at {time.strftime('%H:%M:%S')}"
+            suits = self._send_to_suits("calibrate", {"pose": pose})
+            now = time.monotonic()
+            # The pose service answers with a CalibrationRecord, or refuses in its log only.
+            windows = CALIBRATION_WINDOW_S + (SECOND_POSE_TIMEOUT_S if "+" in pose else 0.0)
+            self._calibration_pending = _Pending(f"calibrate ({label})", suits, now, now + windows + ANSWER_SLACK_S)
+            self._render_calibration(now)
         finally:
             self._calibrate_button.disabled = False
 
     def _toggle_record(self) -> None:
+        now = time.monotonic()
         with self._lock:
             recording = self._record_state is not None and self._record_state.recording
+            pending = self._record_pending
+            if pending is not None and now < pending.deadline_s:
+                return  # a second click before the recorder answered the first (a double click)
+            self._record_pending = None
+            self._record_notice = ""
         if recording:
             self.send(bus.control_key("command"), "record_stop")
+            self._record_pending = _Pending("record_stop", [], now, now + RECORD_ANSWER_S)
         else:
             path = self._record_path.value.strip()
             if not path:
-                self._record_text.content = "**error:** enter a file name first"
-                return
-            self.send(bus.control_key("command"), "record_start", {"path": path})
+                self._record_notice = "**error:** enter a file name first"
+            else:
+                self.send(bus.control_key("command"), "record_start", {"path": path})
+                self._record_pending = _Pending("record_start", [], now, now + RECORD_ANSWER_S, path=path)
+        with self._lock:
+            state = self._record_state
+        self._record_text.content = self._record_markdown(state, now)
+
+    def _record_markdown(self, state: messages.RecordState | None, now: float) -> str:
+        """The recorder's state, or what the viewer knows better: a local error, a command on its way
+        or one no recorder answered (``margsuit replay`` has none)."""
+        with self._lock:
+            pending = self._record_pending
+            if pending is not None and _record_answered(pending, state, self._record_state_received_s):
+                self._record_pending = pending = None
+            if pending is not None and now >= pending.deadline_s:
+                self._record_pending = None
+                self._record_notice = (
+                    f"**error:** no recorder answered {pending.what} within {RECORD_ANSWER_S:.0f} s: nothing is recorded"
+                    + (" (`margsuit replay` does not record; `margsuit run --record FILE` does)" if state is None else "")
+                )
+                pending = None
+            notice = self._record_notice
+        if notice:
+            return notice
+        if pending is not None:
+            doing = f"starting to record to `{pending.path}`" if pending.what == "record_start" else "stopping the recording"
+            return f"{doing}…"
+        return panel.record_markdown(state)
 
     def _toggle_play(self) -> None:
         with self._lock:
@@ -740,6 +846,17 @@ class Viewer:
         for view in self._suits.values():
             for frame in view.frames.values():
                 frame.show_axes = bool(event.target.value)
+
+
+def _record_answered(pending: _Pending, state: messages.RecordState | None, received_s: float) -> bool:
+    """Whether a RecordState that came after the command answers it."""
+    if state is None or received_s < pending.sent_s:
+        return False
+    if pending.what == "record_stop":
+        return not state.recording
+    if state.recording:
+        return True
+    return bool(state.error) and state.path in (pending.path, os.path.expanduser(pending.path))
 
 
 def _closest_speed(speed: float) -> str:

@@ -1,0 +1,159 @@
+"""The panel's buttons in headless Chromium: every outcome of calibrate, heading reset and record
+is shown (no silent failure, no stale text), and walking avatars stay on the floor."""
+
+from __future__ import annotations
+
+import time
+
+import msgspec
+import pytest
+from conftest_browser import CHROMIUM_ARGS, Inbox, two_sessions, wait_for_peer, wait_until, waving_pose
+from playwright.sync_api import sync_playwright
+
+from margsuit.server import bus, messages
+from margsuit.server.recorder import RecorderService
+from margsuit.web.viewer import FLOOR_LENGTH_M, Viewer
+
+pytestmark = pytest.mark.browser
+
+SUITS = ["suit0", "suit1"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture()
+def live():
+    """A viewer of two suits fed from a second session that listens to its commands."""
+    with two_sessions() as (viewer_session, test_session):
+        with Viewer(viewer_session, SUITS, port=0, countdown_s=1.0, max_render_hz=30.0, shadows=False) as viewer:
+            wait_for_peer(viewer_session, test_session, bus.pose_key("suit1"))
+            commands = Inbox(test_session, ["margsuit/*/command", bus.control_key("command")], messages.Command)
+            for suit in SUITS:
+                test_session.put(bus.pose_key(suit), messages.encode(waving_pose(0.0, 0)))
+            wait_until(lambda: all(viewer.segment_node(suit, "hand_l").visible for suit in SUITS), what="both avatars")
+            try:
+                yield viewer, test_session, commands
+            finally:
+                commands.close()
+
+
+def open_page(browser, viewer):
+    page = browser.new_page(viewport={"width": 800, "height": 700})
+    page.goto(viewer.url)
+    page.wait_for_function(
+        "() => window.__viserMutable && Object.keys(window.__viserMutable.nodeRefFromName).some(n => n.endsWith('/hand_l/shape'))",
+        timeout=30_000,
+    )
+    return page
+
+
+def click(page, name):
+    page.get_by_role("button", name=name, exact=True).click(no_wait_after=True)
+
+
+def test_heading_reset_and_calibrate_show_what_the_pose_service_answered(browser, live):
+    viewer, test_session, commands = live
+    page = open_page(browser, viewer)
+    try:
+        click(page, "Heading reset")
+        wait_until(lambda: commands.find(lambda key, c: c.action == "heading_reset"), 10.0, "the heading reset command")
+        page.get_by_text("heading reset sent").wait_for(timeout=5_000)
+        page.get_by_text("suit0: waiting for the pose service").wait_for(timeout=5_000)
+        # The pose service answers with a calibration record: the panel says it is done.
+        record = messages.CalibrationRecord(t_ns=1, seq=1, method="heading_reset", calibration={})
+        test_session.put(bus.calibration_key("suit0"), messages.encode(record))
+        page.get_by_text("suit0: done (heading_reset)").wait_for(timeout=5_000)
+        # A calibrate nobody answers (refused, or no pose service) is not left at "sent".
+        click(page, "Calibrate")
+        page.get_by_text("calibrate (N-pose) sent").wait_for(timeout=10_000)
+        page.get_by_text("suit0: not calibrated: no answer").wait_for(timeout=15_000)
+        assert not page.get_by_text("suit0: done").is_visible()
+    finally:
+        page.close()
+
+
+def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(browser, live, tmp_path):
+    viewer, test_session, commands = live
+    with RecorderService(test_session):
+        page = open_page(browser, viewer)
+        try:
+            page.get_by_text("not recording").wait_for(timeout=10_000)
+            field = page.get_by_role("textbox").last
+            field.fill(str(tmp_path / "take.mcap"))
+            field.press("Enter")
+            wait_until(lambda: viewer._record_path.value == str(tmp_path / "take.mcap"), 5.0, "the file name on the server")
+            page.get_by_role("button", name="Start recording", exact=True).dblclick(no_wait_after=True)
+            page.get_by_text(f"REC {tmp_path / 'take.mcap'}").wait_for(timeout=10_000)
+            time.sleep(1.0)  # a second record_start would have gone out by now
+            starts = [c for _, c in commands.items if c.action == "record_start"]
+            assert len(starts) == 1, starts
+            click(page, "Stop recording")
+            page.get_by_text("stopped; last file").wait_for(timeout=10_000)
+            assert sorted(p.name for p in tmp_path.iterdir()) == ["take.mcap"]
+            # No file name: the error stays past several panel refreshes (2 Hz), until the next click.
+            field.fill("   ")
+            field.press("Enter")
+            wait_until(lambda: viewer._record_path.value == "   ", 5.0, "the blank name on the server")
+            click(page, "Start recording")
+            page.get_by_text("enter a file name first").wait_for(timeout=5_000)
+            time.sleep(1.5)
+            assert page.get_by_text("enter a file name first").is_visible()
+        finally:
+            page.close()
+
+
+def test_record_with_no_recorder_says_nothing_is_recorded(browser, live):
+    viewer, _, commands = live
+    page = open_page(browser, viewer)
+    try:
+        click(page, "Start recording")
+        wait_until(lambda: commands.find(lambda key, c: c.action == "record_start"), 10.0, "the record_start command")
+        page.get_by_text("no recorder answered record_start").wait_for(timeout=10_000)
+        assert page.get_by_text("nothing is recorded").is_visible()
+    finally:
+        page.close()
+
+
+def test_an_avatar_that_walks_4_m_stays_on_the_floor(browser):
+    """The simulated wearer walks ~3.5-4 m out along +x and back; the floor goes with him."""
+    with two_sessions() as (viewer_session, test_session):
+        with Viewer(viewer_session, ["walker"], port=0, max_render_hz=30.0, shadows=False) as viewer:
+            wait_for_peer(viewer_session, test_session, bus.pose_key("walker"))
+            publisher = bus.publisher(test_session, bus.pose_key("walker"))
+            try:
+                page = open_page_after_first_pose(browser, viewer, publisher)
+                try:
+                    for seq, x_m in enumerate((1.0, 2.0, 3.0, 4.0, 4.5), start=1):
+                        pose = waving_pose(0.0, seq)
+                        pose = msgspec.structs.replace(pose, positions=[[x + x_m, y, z] for x, y, z in pose.positions])
+                        publisher.put(messages.encode(pose))
+                        time.sleep(0.3)
+
+                    def pelvis_on_the_floor():
+                        # The pelvis in the floor grid's own frame (x along its length), as the page has them.
+                        x, y, _ = page.evaluate(
+                            """() => { const nodes = window.__viserMutable.nodeRefFromName;
+                                const pelvis = nodes['/walker/pelvis'];
+                                const p = nodes['/floor'].worldToLocal(pelvis.getWorldPosition(pelvis.position.clone()));
+                                return [p.x, p.y, p.z]; }"""
+                        )
+                        moved = abs(viewer.segment_node("walker", "pelvis").position[0] - 4.5) < 1e-6
+                        return moved and abs(x) < FLOOR_LENGTH_M / 2 - 1.0 and abs(y) < 2.0
+
+                    wait_until(pelvis_on_the_floor, 10.0, "the avatar at x = 4.5 m over the floor, in the page")
+                finally:
+                    page.close()
+            finally:
+                publisher.undeclare()
+
+
+def open_page_after_first_pose(browser, viewer, publisher):
+    publisher.put(messages.encode(waving_pose(0.0, 0)))
+    wait_until(lambda: viewer.segment_node("walker", "hand_l").visible, what="the avatar")
+    return open_page(browser, viewer)
