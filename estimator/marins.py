@@ -48,6 +48,7 @@ from margsuit.estimator import smallmatrix as sm
 STATE_SIZE = 7
 CHUNK = 768  # filters per inner step: the temporaries stay in cache; results are per filter
 LARGE_DEVIATION = 10.0  # rad, measurement deviation of an unusable direction (no information)
+MAX_INTERVAL_S = 60.0  # s without a usable sample after which a filter starts afresh from its next one
 
 
 @dataclass(frozen=True)
@@ -428,6 +429,12 @@ class MarinsBank:
         usable = fine[:, 0] & fine[:, 1]
         mag_usable = fine[:, 2] & np.asarray(mag_valid, dtype=bool)
         started = self._initialised[idx]
+        if np.count_nonzero(dt > MAX_INTERVAL_S):
+            # after a minute without a sample the prediction means nothing (and beyond ~1e7 s its
+            # covariance overflows): start afresh from this sample, keeping the gyroscope bias
+            stale = dt > MAX_INTERVAL_S
+            self._initialised[idx[stale]] = False
+            started = started & ~stale
 
         if np.count_nonzero(usable & started) == k:  # the steady state: every filter tracking
             if k <= CHUNK:
@@ -445,7 +452,12 @@ class MarinsBank:
         trace_out = np.full(k, np.nan)
         # NaN samples: no output, the time counts toward the next sample's interval
         skipped = ~usable & started
-        self._packed[idx[skipped], PACKED_COLUMNS["skipped_time"]] += dt[skipped]
+        skipped_column = PACKED_COLUMNS["skipped_time"]
+        self._packed[idx[skipped], skipped_column] += dt[skipped]
+        stale = skipped & (self._packed[idx, skipped_column] > MAX_INTERVAL_S)
+        if np.count_nonzero(stale):  # a long run of unusable samples: start afresh from the next usable one
+            self._initialised[idx[stale]] = False
+            started = started & ~stale
         for rows, step in ((usable & ~started, self._initialise), (usable & started, self._step)):
             selected = np.flatnonzero(rows)
             for begin in range(0, selected.size, CHUNK):

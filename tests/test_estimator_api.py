@@ -116,3 +116,33 @@ def test_mag_invalid_rows_do_not_use_the_magnetometer():
         qa, _, _ = bank_a.update([0], gyr[i : i + 1], acc[i : i + 1], mag[i : i + 1] if i == 0 else wrong, [0.01], [i == 0])
         qb, _, _ = bank_b.update([0], gyr[i : i + 1], acc[i : i + 1], mag[i : i + 1] if i == 0 else np.full((1, 3), np.nan), [0.01], [i == 0])
         assert np.array_equal(qa, qb)
+
+
+@pytest.mark.parametrize("name", ["marins", "marins-paper"])
+@pytest.mark.parametrize("unusable_run", [False, True])
+def test_after_more_than_a_minute_without_a_sample_the_filter_starts_afresh(name, unusable_run):
+    """Gaps of any length (a recording paused for days: 1e7 s overflowed the covariance) or a
+    long run of unusable samples: the next sample initialises the filter as a first one does."""
+    time_s, gyr, acc, mag, truth = synthetic_motion(200)
+    fresh = make_bank(name, 1)
+    first = fresh.update([0], gyr[150:151], acc[150:151], mag[150:151], np.array([0.0]), np.ones(1, bool))
+    bank = make_bank(name, 1)
+    for i in range(50):  # half a second: no rest long enough for a gyroscope bias
+        bank.update([0], gyr[i : i + 1], acc[i : i + 1], mag[i : i + 1], np.array([0.01]), np.ones(1, bool))
+    if unusable_run:
+        nan = np.full((1, 3), np.nan)
+        for _ in range(70):  # 70 s of NaN samples
+            assert np.isnan(bank.update([0], nan, acc[:1], mag[:1], np.array([1.0]), np.ones(1, bool))[0]).all()
+        gap = np.array([1.0])
+    else:
+        gap = np.array([1e7])
+    with np.errstate(all="raise"):  # no overflow on the way
+        q, rate, trace = bank.update([0], gyr[150:151], acc[150:151], mag[150:151], gap, np.ones(1, bool))
+    np.testing.assert_allclose(q, first[0], rtol=0, atol=1e-12)
+    assert np.isfinite(rate).all() and np.isfinite(trace).all()
+    # ... and tracks on from there.
+    for i in range(151, 200):
+        q, _, _ = bank.update([0], gyr[i : i + 1], acc[i : i + 1], mag[i : i + 1], np.array([0.01]), np.ones(1, bool))
+    assert np.isfinite(q).all()
+    if name == "marins":
+        assert np.degrees(quat.angle_between(q[0], truth[199])) < 5.0
