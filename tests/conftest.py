@@ -29,6 +29,43 @@ def margsuit_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "margsuit", *args]
 
 
+def run_on_terminal(*args: str, interrupt_at: bytes | None = None, columns: int = 100, timeout_s: float = 120.0) -> tuple[str, int, bool]:
+    """``margsuit ARGS`` with its stdin/stdout/stderr on a pseudo-terminal (as a user runs it: progress
+    bars show only there). ``interrupt_at``: a regular expression; Ctrl-C (SIGINT) is sent once the
+    output matches it. Returns the output, the exit code and whether Ctrl-C was sent."""
+    import fcntl
+    import pty
+    import re
+    import select
+    import signal
+    import struct
+    import termios
+
+    controller, terminal = pty.openpty()
+    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, columns, 0, 0))  # a fresh pty is 0 columns wide
+    process = subprocess.Popen(margsuit_command(*map(str, args)), stdin=terminal, stdout=terminal, stderr=terminal, close_fds=True)
+    os.close(terminal)
+    output, interrupted = b"", False
+    try:
+        while True:
+            ready, _, _ = select.select([controller], [], [], timeout_s)
+            assert ready, f"no output for {timeout_s} s: {output!r}"
+            try:
+                chunk = os.read(controller, 4096)
+            except OSError:  # EIO: the process closed the terminal
+                break
+            if not chunk:
+                break
+            output += chunk
+            if interrupt_at is not None and not interrupted and re.search(interrupt_at, output):
+                process.send_signal(signal.SIGINT)
+                interrupted = True
+    finally:
+        code = process.wait(60)
+        os.close(controller)
+    return output.decode(errors="replace"), code, interrupted
+
+
 @pytest.fixture
 def run_cli():
     """Run ``margsuit ARGS`` to completion; returns the CompletedProcess."""

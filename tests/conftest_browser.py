@@ -29,6 +29,31 @@ CHROMIUM_ARGS = [
 ]
 
 
+@contextlib.contextmanager
+def chromium() -> Iterator[object]:
+    """Debian's headless Chromium through playwright."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def open_page(browser, viewer, wait_for_scene: bool = True, height: int = 500):
+    """A new page on the viewer; ``wait_for_scene``: until the avatars' meshes have arrived."""
+    page = browser.new_page(viewport={"width": 800, "height": height})
+    page.goto(viewer.url)
+    if wait_for_scene:
+        page.wait_for_function(
+            "() => window.__viserMutable && Object.keys(window.__viserMutable.nodeRefFromName).some(n => n.endsWith('/hand_l/shape'))",
+            timeout=30_000,
+        )
+    return page
+
+
 def wait_until(condition: Callable[[], object], timeout_s: float = 10.0, what: str = "condition") -> object:
     """Poll ``condition`` until it returns something truthy; fail after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s

@@ -7,8 +7,8 @@ import time
 
 import msgspec
 import pytest
-from conftest_browser import CHROMIUM_ARGS, Inbox, two_sessions, wait_for_peer, wait_until, waving_pose
-from playwright.sync_api import sync_playwright
+from conftest_browser import Inbox, chromium, two_sessions, wait_for_peer, wait_until, waving_pose
+from conftest_browser import open_page as open_viewer_page
 
 from margsuit.server import bus, messages
 from margsuit.server.recorder import RecorderService
@@ -21,10 +21,8 @@ SUITS = ["suit0", "suit1"]
 
 @pytest.fixture(scope="module")
 def browser():
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        yield chromium
-        chromium.close()
+    with chromium() as browser:
+        yield browser
 
 
 @pytest.fixture()
@@ -44,13 +42,7 @@ def live():
 
 
 def open_page(browser, viewer):
-    page = browser.new_page(viewport={"width": 800, "height": 700})
-    page.goto(viewer.url)
-    page.wait_for_function(
-        "() => window.__viserMutable && Object.keys(window.__viserMutable.nodeRefFromName).some(n => n.endsWith('/hand_l/shape'))",
-        timeout=30_000,
-    )
-    return page
+    return open_viewer_page(browser, viewer, height=700)
 
 
 def click(page, name):

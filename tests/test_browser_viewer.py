@@ -9,9 +9,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from conftest_browser import CHROMIUM_ARGS, Inbox, PosePublisher, two_sessions, wait_for_peer, wait_until, waving_pose
+from conftest_browser import Inbox, PosePublisher, chromium, open_page, two_sessions, wait_for_peer, wait_until, waving_pose
 from PIL import Image
-from playwright.sync_api import sync_playwright
 
 from margsuit.server import bus, messages
 from margsuit.skeleton.segments import SEGMENTS
@@ -51,21 +50,8 @@ def live():
 
 @pytest.fixture(scope="module")
 def browser():
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        yield chromium
-        chromium.close()
-
-
-def open_page(browser, viewer, wait_for_scene=True):
-    page = browser.new_page(viewport={"width": 800, "height": 500})
-    page.goto(viewer.url)
-    if wait_for_scene:
-        page.wait_for_function(
-            "() => window.__viserMutable && Object.keys(window.__viserMutable.nodeRefFromName).some(n => n.endsWith('/hand_l/shape'))",
-            timeout=30_000,
-        )
-    return page
+    with chromium() as browser:
+        yield browser
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,6 @@
 """`margsuit estimate IN.csv -o OUT.csv [--filter NAME]` run as a real process."""
 
+import re
 import subprocess
 import sys
 
@@ -8,6 +9,8 @@ import pytest
 
 from margsuit.estimator import estimate_recording
 from margsuit.estimator import quaternion as quat
+
+from conftest import run_on_terminal
 
 HEADER = "time_s,gx,gy,gz,ax,ay,az,mx,my,mz"
 
@@ -133,56 +136,25 @@ def test_output_in_a_missing_folder_or_a_folder_is_a_user_error(tmp_path):
     assert done.returncode == 2 and "is a folder" in done.stderr and "Traceback" not in done.stderr
 
 
-def run_on_terminal(args, until=None, interrupt=False):
-    """The command with stdout/stderr on a pseudo terminal (as a user runs it); its output and exit code.
-
-    ``interrupt``: send Ctrl-C (SIGINT) once ``until`` shows up in the output."""
-    import fcntl
-    import os
-    import pty
-    import select
-    import signal
-    import struct
-    import termios
-
-    leader, follower = pty.openpty()
-    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a fresh pty is 0 columns wide
-    process = subprocess.Popen(
-        [sys.executable, "-m", "margsuit", "estimate", *map(str, args)], stdin=follower, stdout=follower, stderr=follower, close_fds=True
-    )
-    os.close(follower)
-    output = b""
-    sent = False
-    while True:
-        ready, _, _ = select.select([leader], [], [], 120)
-        assert ready, output
-        try:
-            chunk = os.read(leader, 4096)
-        except OSError:  # EIO: the process closed the terminal
-            break
-        if not chunk:
-            break
-        output += chunk
-        if interrupt and not sent and until is not None and until.encode() in output:
-            process.send_signal(signal.SIGINT)
-            sent = True
-    os.close(leader)
-    return output.decode(errors="replace"), process.wait(timeout=60)
+def on_terminal(args, until=None, interrupt=False):
+    """``margsuit estimate ARGS`` on a pseudo terminal: its output and exit code (Ctrl-C once ``until`` shows)."""
+    output, code, _ = run_on_terminal("estimate", *args, interrupt_at=re.escape(until.encode()) if interrupt else None, columns=120)
+    return output, code
 
 
 def test_progress_bar_on_a_terminal(tmp_path):
     write_motion(tmp_path / "in.csv", count=3000)
-    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"])
+    output, code = on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"])
     assert code == 0, output
     assert "estimate marins" in output and "3000/3000" in output
-    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv", "--no-progress"])
+    output, code = on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv", "--no-progress"])
     assert code == 0 and "3000/3000" not in output and "wrote 3000 rows" in output
 
 
 def test_ctrl_c_says_so_exits_130_and_keeps_the_previous_output(tmp_path):
     write_motion(tmp_path / "in.csv", count=200000)
     (tmp_path / "out.csv").write_text("previous\n")
-    output, code = run_on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"], until="rows/s", interrupt=True)
+    output, code = on_terminal([tmp_path / "in.csv", "-o", tmp_path / "out.csv"], until="rows/s", interrupt=True)
     assert code == 130, output
     assert "interrupted" in output and "Traceback" not in output
     assert (tmp_path / "out.csv").read_text() == "previous\n"

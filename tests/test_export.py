@@ -3,14 +3,7 @@
 from __future__ import annotations
 
 import csv
-import fcntl
 import os
-import pty
-import select
-import struct
-import subprocess
-import sys
-import termios
 
 import msgspec
 import numpy as np
@@ -21,6 +14,7 @@ from margsuit.server.errors import UserError
 from margsuit.server.export import CSV_HEADER, export_bvh, export_csv
 from margsuit.skeleton.bvh import bvh_to_orientations, read_bvh
 from margsuit.skeleton.segments import SEGMENTS
+from conftest import run_on_terminal
 from test_recording import record, simulated_messages
 
 SESSION_START_NS = 7_000_000_000  # sensor time of the first sample
@@ -106,27 +100,6 @@ def test_export_command_line(recording, tmp_path, run_cli):
 
 def test_progress_bar_on_a_terminal(recording, tmp_path):
     path, _ = recording
-    controller, terminal = pty.openpty()
-    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a 100-column terminal
-    command = [sys.executable, "-m", "margsuit", "export", path, "--format", "csv", "-o", str(tmp_path / "tty")]
-    process = subprocess.Popen(command, stdin=terminal, stdout=terminal, stderr=terminal, close_fds=True)
-    os.close(terminal)
-    output = b""
-    try:
-        while True:
-            ready, _, _ = select.select([controller], [], [], 30)
-            if not ready:
-                break
-            try:
-                chunk = os.read(controller, 4096)
-            except OSError:  # the terminal closed: the process is done
-                break
-            if not chunk:
-                break
-            output += chunk
-    finally:
-        process.wait(30)
-        os.close(controller)
-    text = output.decode(errors="replace")
-    assert process.returncode == 0, text
+    text, code, _ = run_on_terminal("export", path, "--format", "csv", "-o", tmp_path / "tty")
+    assert code == 0, text
     assert "export csv" in text and "100%" in text

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from margsuit.server import bus
 from margsuit.server.mcap_io import open_recording
 from margsuit.server.replay import Replayer
+from conftest import run_on_terminal
 from test_recording import record, simulated_messages
 
 
@@ -222,47 +223,14 @@ def big_recording(path: str, seconds: float) -> None:
 
 
 def test_ctrl_c_during_an_export_exits_130_and_leaves_no_partial_file(tmp_path):
-    import fcntl
-    import pty
-    import select
-    import signal
-    import struct
-    import subprocess
-    import sys
-    import termios
-
     path = str(tmp_path / "long.mcap")
     big_recording(path, 120.0)
     assert os.path.getsize(path) > 4 << 20
     out = tmp_path / "out"
-    controller, terminal = pty.openpty()
-    fcntl.ioctl(terminal, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
-    command = [sys.executable, "-m", "margsuit", "export", path, "--format", "csv", "-o", str(out)]
-    process = subprocess.Popen(command, stdin=terminal, stdout=terminal, stderr=terminal, close_fds=True)
-    os.close(terminal)
-    output = b""
-    interrupted = False
-    try:
-        while True:
-            ready, _, _ = select.select([controller], [], [], 30)
-            if not ready:
-                break
-            try:
-                chunk = os.read(controller, 4096)
-            except OSError:  # the terminal closed: the process is done
-                break
-            if not chunk:
-                break
-            output += chunk
-            if not interrupted and re.search(rb"export csv:\s+\d+%", output):
-                process.send_signal(signal.SIGINT)  # Ctrl-C while the bar moves
-                interrupted = True
-    finally:
-        process.wait(30)
-        os.close(controller)
-    text = output.decode(errors="replace")
+    # Ctrl-C while the bar moves
+    text, code, interrupted = run_on_terminal("export", path, "--format", "csv", "-o", out, interrupt_at=rb"export csv:\s+\d+%")
     assert interrupted, text
-    assert process.returncode == 130, text
+    assert code == 130, text
     assert "interrupted: nothing was written" in text and "Traceback" not in text
     assert "100%" not in text  # the bar stops where the export stopped
     assert not [p for p in out.rglob("*") if p.is_file()]
