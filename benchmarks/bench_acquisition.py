@@ -15,10 +15,12 @@ import time
 
 import numpy as np
 
-from margsuit.server import bus, messages, protocol
-from margsuit.server.acquisition import SIMULATION_BLOCK_S, default_mapping
-from margsuit.server.serial_source import HubDecoder
-from margsuit.server.simulator import Simulator, SimulatorParams
+from margsuit.server.transport import bus, messages
+
+from margsuit.server.acquisition import protocol
+from margsuit.server.acquisition.service import SIMULATION_BLOCK_S, default_mapping
+from margsuit.server.acquisition.serial_source import HubDecoder
+from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 
 
 def hub_stream(seconds: float, rate_hz: float = 200.0, text: bool = False) -> tuple[bytes, int]:
@@ -135,7 +137,7 @@ def bench_live(suits: int, seconds: float) -> None:
     """run_simulation for ``suits`` suits in real time; the subscriber runs in another process."""
     import multiprocessing
 
-    from margsuit.server.acquisition import run_simulation
+    from margsuit.server.acquisition.service import run_simulation
 
     endpoint = bus.free_tcp_endpoint()
     context = multiprocessing.get_context("spawn")

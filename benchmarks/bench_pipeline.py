@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from margsuit.server import bench
+from margsuit.server.pipeline import bench
 
 
 def main(argv=None) -> int:

@@ -28,9 +28,9 @@ import time
 
 import numpy as np
 
-from margsuit.server import bus, messages
-from margsuit.server.mcap_io import open_recording
-from margsuit.server.recorder import RecorderService
+from margsuit.server.transport import bus, messages
+from margsuit.server.recording.mcap_io import open_recording
+from margsuit.server.recording.recorder import RecorderService
 from margsuit.skeleton.segments import SEGMENTS
 
 
@@ -154,8 +154,8 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     from test_recording import record, simulated_messages
 
     from margsuit.estimator import make_bank
-    from margsuit.server.reestimate import can_run_in_parallel, reestimate_batches, reestimator_for
-    from margsuit.server.replay import Replayer
+    from margsuit.server.recording.reestimate import can_run_in_parallel, reestimate_batches, reestimator_for
+    from margsuit.server.recording.replay import Replayer
 
     rate_hz = 100.0
     ticks = int(seconds * rate_hz)

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from margsuit.server import bus
+from margsuit.server.transport import bus
 
 
 @pytest.fixture

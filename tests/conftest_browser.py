@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
+from margsuit.server.transport import bus, messages
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.kinematics import forward_kinematics
 from margsuit.skeleton.segments import INDEX, SEGMENTS

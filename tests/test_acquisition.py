@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from margsuit.estimator import quaternion as quat
-from margsuit.server import bus, messages
-from margsuit.server.acquisition import (
+from margsuit.server.transport import bus, messages
+from margsuit.server.acquisition.service import (
     DEFAULT_BAUD,
     SourceSpec,
     check_mapping,
@@ -17,9 +17,9 @@ from margsuit.server.acquisition import (
     parse_source_spec,
     run_acquisition,
 )
-from margsuit.server.errors import UserError
-from margsuit.server.health import SILENT_AFTER_S, SensorHealthTracker
-from margsuit.server.simulator import SimulatorParams
+from margsuit.errors import UserError
+from margsuit.server.acquisition.health import SILENT_AFTER_S, SensorHealthTracker
+from margsuit.server.acquisition.simulator import SimulatorParams
 from margsuit.skeleton.segments import SEGMENTS
 
 WAIT_S = 15.0

@@ -17,8 +17,8 @@ from playwright.sync_api import sync_playwright
 
 from conftest import margsuit_command
 from conftest_browser import CHROMIUM_ARGS, wait_until
-from margsuit.server import bus, messages
-from margsuit.server.messages import CalibrationRecord
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import CalibrationRecord
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 

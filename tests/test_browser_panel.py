@@ -10,8 +10,8 @@ import pytest
 from conftest_browser import Inbox, chromium, two_sessions, wait_for_peer, wait_until, waving_pose
 from conftest_browser import open_page as open_viewer_page
 
-from margsuit.server import bus, messages
-from margsuit.server.recorder import RecorderService
+from margsuit.server.transport import bus, messages
+from margsuit.server.recording.recorder import RecorderService
 from margsuit.web.viewer import FLOOR_LENGTH_M, Viewer
 
 pytestmark = pytest.mark.browser

@@ -12,7 +12,7 @@ import pytest
 from conftest_browser import Inbox, PosePublisher, chromium, open_page, two_sessions, wait_for_peer, wait_until, waving_pose
 from PIL import Image
 
-from margsuit.server import bus, messages
+from margsuit.server.transport import bus, messages
 from margsuit.skeleton.segments import SEGMENTS
 from margsuit.web.viewer import Viewer
 

@@ -5,8 +5,8 @@ import threading
 import pytest
 
 from margsuit.errors import UserError
-from margsuit.server import bus, messages
-from margsuit.server.messages import ImuSample, Orientation
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import ImuSample, Orientation
 
 
 def test_two_sessions_exchange_typed_messages_and_pick_one_limb(endpoint):
@@ -64,7 +64,7 @@ def test_a_busy_listen_endpoint_is_refused(endpoint):
 _THREAD_STATE_PROBE = """
 import sys, threading
 import zenoh
-from margsuit.server import bus
+from margsuit.server.transport import bus
 
 keep = sys.argv[1] == "keep"
 local = threading.local()

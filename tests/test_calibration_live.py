@@ -16,10 +16,10 @@ import pytest
 
 from margsuit.estimator import make_bank
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.messages import CalibrationRecord, Command, Orientation, Pose
-from margsuit.server.pose_service import PoseService
-from margsuit.server.simulator import STILL_S, Simulator, SimulatorParams
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import CalibrationRecord, Command, Orientation, Pose
+from margsuit.server.pipeline.pose_service import PoseService
+from margsuit.server.acquisition.simulator import STILL_S, Simulator, SimulatorParams
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration, calibrate, yaw
 from margsuit.skeleton.posture import joint_angles, segment_orientations

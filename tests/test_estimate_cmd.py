@@ -164,7 +164,7 @@ def test_ctrl_c_says_so_exits_130_and_keeps_the_previous_output(tmp_path):
 def test_reading_a_long_file_takes_about_the_memory_of_its_numbers(tmp_path):
     import tracemalloc
 
-    from margsuit.server.estimate_cmd import read_samples
+    from margsuit.server.recording.estimate_csv import read_samples
 
     write_motion(tmp_path / "in.csv", count=50000)
     tracemalloc.start()

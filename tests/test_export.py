@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from margsuit.estimator import quaternion
-from margsuit.server.errors import UserError
-from margsuit.server.export import CSV_HEADER, export_bvh, export_csv
+from margsuit.errors import UserError
+from margsuit.server.recording.export import CSV_HEADER, export_bvh, export_csv
 from margsuit.skeleton.bvh import bvh_to_orientations, read_bvh
 from margsuit.skeleton.segments import SEGMENTS
 from conftest import run_on_terminal

@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from margsuit.server import bus, messages
-from margsuit.server.messages import Orientation, Status
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import Orientation, Status
 
 from conftest import margsuit_command
 

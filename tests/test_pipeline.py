@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 
 from margsuit.errors import UserError
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.messages import Orientation, Status
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import Orientation, Status
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
 from margsuit.skeleton.posture import contact_points, foot_points
@@ -227,7 +227,7 @@ def test_a_viewer_port_just_freed_is_taken(http_port):
     TIME_WAIT; the next run on the same port must not call it busy (the viewer's server can bind)."""
     import socket
 
-    from margsuit.server.run import _check_http_port
+    from margsuit.server.pipeline.config import check_http_port
 
     with socket.socket() as server:
         server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -238,13 +238,13 @@ def test_a_viewer_port_just_freed_is_taken(http_port):
         accepted.close()  # the server closes first: its port is now in TIME_WAIT
         client.recv(1)
         client.close()
-    _check_http_port("127.0.0.1", http_port)  # no UserError
+    check_http_port("127.0.0.1", http_port)  # no UserError
     with socket.socket() as listener:
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         listener.bind(("127.0.0.1", http_port))
         listener.listen()
         with pytest.raises(UserError, match=str(http_port)):
-            _check_http_port("127.0.0.1", http_port)
+            check_http_port("127.0.0.1", http_port)
 
 
 def test_a_busy_zenoh_endpoint_is_refused(run_cli, endpoint):
@@ -385,8 +385,8 @@ def test_the_pose_service_composes_every_tick_of_several_suits_as_each_alone(end
     import numpy as np
 
     from margsuit.estimator import quaternion
-    from margsuit.server.messages import Pose
-    from margsuit.server.pose_service import PoseService
+    from margsuit.server.transport.messages import Pose
+    from margsuit.server.pipeline.pose_service import PoseService
     from margsuit.skeleton.body import BodyModel
     from margsuit.skeleton.posture import ANGLE_NAMES, FootContact, compute_posture
 

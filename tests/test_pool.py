@@ -2,7 +2,7 @@
 
 from hypothesis import given, strategies as st
 
-from margsuit.server.pool import assign
+from margsuit.server.pipeline.pool import assign
 from margsuit.skeleton.segments import SEGMENTS
 
 KEYS = [f"suit{s}/{name}" for s in range(3) for name in SEGMENTS]
@@ -46,7 +46,7 @@ def test_no_workers_no_assignment():
 
 def test_stages_listen_where_the_run_listens():
     """A worker on another machine reaches the stages through the addresses they gossip."""
-    from margsuit.server.run import stage_listen_endpoint
+    from margsuit.server.pipeline.stages import stage_listen_endpoint
 
     assert stage_listen_endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:0"
     assert stage_listen_endpoint("tcp/0.0.0.0:7447") == "tcp/0.0.0.0:0"

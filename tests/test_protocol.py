@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from margsuit.server import protocol
-from margsuit.server.protocol import Frame, Line, StreamParser
+from margsuit.server.acquisition import protocol
+from margsuit.server.acquisition.protocol import Frame, Line, StreamParser
 
 
 def bitwise_crc16_ccitt_false(data: bytes) -> int:

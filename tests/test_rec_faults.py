@@ -12,9 +12,9 @@ import re
 import pytest
 from mcap.reader import make_reader
 
-from margsuit.server import bus
-from margsuit.server.mcap_io import open_recording
-from margsuit.server.replay import Replayer
+from margsuit.server.transport import bus
+from margsuit.server.recording.mcap_io import open_recording
+from margsuit.server.recording.replay import Replayer
 from conftest import run_on_terminal
 from test_recording import record, simulated_messages
 
@@ -204,8 +204,8 @@ def test_export_that_cannot_write_is_one_line_and_leaves_earlier_files_as_they_w
 
 def big_recording(path: str, seconds: float) -> None:
     """Orientations of two suits at 100 Hz written straight through the recorder's file writer."""
-    from margsuit.server import messages
-    from margsuit.server.recorder import _File
+    from margsuit.server.transport import messages
+    from margsuit.server.recording.recorder import _File
     from margsuit.skeleton.segments import SEGMENTS
 
     file = _File(path, {"body": {"height_m": 1.8}})
@@ -303,8 +303,8 @@ def test_record_start_from_the_viewer_twice_with_the_same_name_keeps_both_files(
     """The viewer's file field keeps its name: Record, Stop, Record again must not replace the first take."""
     import msgspec
 
-    from margsuit.server import messages
-    from margsuit.server.recorder import RecorderService
+    from margsuit.server.transport import messages
+    from margsuit.server.recording.recorder import RecorderService
     from test_recording import StateWatcher, command, wait_matched, wait_until
 
     path = str(tmp_path / "session.mcap")
@@ -391,7 +391,7 @@ def test_ctrl_c_during_a_replay_exits_0_and_says_where_it_stopped(tmp_path):
 
 def test_a_record_start_with_an_impossible_path_leaves_the_recorder_working(tmp_path):
     """A NUL in the path (any bus client can send one) is an error in RecordState, not the end of the writer thread."""
-    from margsuit.server.recorder import RecorderService
+    from margsuit.server.recording.recorder import RecorderService
     from test_recording import StateWatcher, command
 
     good = str(tmp_path / "after.mcap")
@@ -414,8 +414,8 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
     thread: nothing after it was recorded. Now it is kept as it came, the tf and the BVH leave it out."""
     import msgspec
 
-    from margsuit.server import messages
-    from margsuit.server.recorder import tf_topic
+    from margsuit.server.transport import messages
+    from margsuit.server.recording.recorder import tf_topic
 
     items = [(key, m) for key, m in simulated_messages(30, seed=12) if key.endswith("/pose")]
     bad = msgspec.structs.replace(items[10][1], q=items[10][1].q[:3])
@@ -437,12 +437,12 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
 def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_path):
     """t_ns = -5 cannot be an MCAP publish time (u64): it ended the writer thread (struct.error).
     Now the receive time stands in for it."""
-    from margsuit.server import messages
+    from margsuit.server.transport import messages
 
     items = [(key, m) for key, m in simulated_messages(5, seed=13) if "/imu/" in key]
     path = str(tmp_path / "negative.mcap")
     endpoint = bus.free_tcp_endpoint()
-    from margsuit.server.recorder import RecorderService
+    from margsuit.server.recording.recorder import RecorderService
     from test_recording import Publishers, wait_until
 
     with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
@@ -464,8 +464,8 @@ def test_a_message_with_a_negative_time_is_recorded_and_recording_goes_on(tmp_pa
 
 def recording_with_undecodable_messages(path: str) -> list:
     """Orientations and poses of one suit, an orientation missing its fields and a pose that is not JSON among them."""
-    from margsuit.server import messages
-    from margsuit.server.recorder import _File
+    from margsuit.server.transport import messages
+    from margsuit.server.recording.recorder import _File
 
     items = [(key, m) for key, m in simulated_messages(10, seed=14) if "/orientation/" in key or key.endswith("/pose")]
     file = _File(path, {})

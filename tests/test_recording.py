@@ -20,10 +20,10 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.mcap_io import message_type_of_key, metadata_values, open_recording
-from margsuit.server.recorder import RecorderService, tf_topic
-from margsuit.server.simulator import Simulator
+from margsuit.server.transport import bus, messages
+from margsuit.server.recording.mcap_io import message_type_of_key, metadata_values, open_recording
+from margsuit.server.recording.recorder import RecorderService, tf_topic
+from margsuit.server.acquisition.simulator import Simulator
 from margsuit.skeleton.calibration import Calibration
 from margsuit.skeleton.segments import PARENT, SEGMENTS
 
@@ -373,8 +373,8 @@ def test_record_state_is_published_every_second(tmp_path):
 RECORDING_CHILD = textwrap.dedent(
     """
     import sys, threading
-    from margsuit.server import bus
-    from margsuit.server.recorder import RecorderService
+    from margsuit.server.transport import bus
+    from margsuit.server.recording.recorder import RecorderService
     endpoint, path = sys.argv[1], sys.argv[2]
     with bus.open_session(listen=[endpoint]) as session, RecorderService(session, path, {"configuration": {"child": True}}):
         print("ready", flush=True)
@@ -384,7 +384,7 @@ RECORDING_CHILD = textwrap.dedent(
 
 
 def test_kill_9_loses_at_most_the_last_second_and_repair_recovers_the_rest(tmp_path):
-    from margsuit.server.repair import repair
+    from margsuit.server.recording.repair import repair
 
     path = str(tmp_path / "killed.mcap")
     endpoint = bus.free_tcp_endpoint()

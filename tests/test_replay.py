@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import open_recording
-from margsuit.server.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
-from margsuit.server.replay import Replayer, run_replay
+from margsuit.server.transport import bus, messages
+from margsuit.errors import UserError
+from margsuit.server.recording.mcap_io import open_recording
+from margsuit.server.recording.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
+from margsuit.server.recording.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
 from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures, contact_points, foot_points

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from margsuit.server import scheduling
+from margsuit.server.pipeline import scheduling
 
 from conftest import margsuit_command
 

@@ -15,11 +15,13 @@ import tty
 import numpy as np
 import pytest
 
-from margsuit.server import bus, messages, protocol
-from margsuit.server.acquisition import parse_source_spec, run_acquisition
-from margsuit.server.errors import UserError
-from margsuit.server.protocol import Frame, Line
-from margsuit.server.serial_source import HubClock, HubDecoder
+from margsuit.server.transport import bus, messages
+
+from margsuit.server.acquisition import protocol
+from margsuit.server.acquisition.service import parse_source_spec, run_acquisition
+from margsuit.errors import UserError
+from margsuit.server.acquisition.protocol import Frame, Line
+from margsuit.server.acquisition.serial_source import HubClock, HubDecoder
 from margsuit.skeleton.segments import SEGMENTS
 
 WAIT_S = 10.0  # s, longest wait for an expected message

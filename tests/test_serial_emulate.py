@@ -11,8 +11,8 @@ import threading
 import numpy as np
 import pytest
 
-from margsuit.server import bus, messages
-from margsuit.server.acquisition import parse_source_spec, run_acquisition
+from margsuit.server.transport import bus, messages
+from margsuit.server.acquisition.service import parse_source_spec, run_acquisition
 
 WAIT_S = 15.0
 
@@ -148,7 +148,7 @@ def test_emulated_real_full_body_recording(tmp_path):
     """Real 6-axis data in the qmt layout: 15 of its 16 IMUs arrive on our segments, unchanged."""
     from pathlib import Path
 
-    from margsuit.server.emulate import QMT_SEGMENTS
+    from margsuit.server.acquisition.emulate import QMT_SEGMENTS
 
     excerpt = Path(__file__).parent / "data" / "fullbody_acquisition_excerpt.npz"
     data = np.load(excerpt)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from margsuit.estimator import quaternion as quat
-from margsuit.server.simulator import (
+from margsuit.server.acquisition.simulator import (
     GRAVITY,
     PROGRAM_S,
     REST_S,

@@ -11,8 +11,8 @@ import pytest
 from conftest_browser import BODY, PosePublisher, two_sessions, wait_for_peer, wait_until, waving_pose
 
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.errors import UserError
+from margsuit.server.transport import bus, messages
+from margsuit.errors import UserError
 from margsuit.skeleton.kinematics import forward_kinematics
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 from margsuit.web import panel, shapes

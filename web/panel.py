@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from margsuit.server.messages import RecordState, ReplayState, Status
+from margsuit.server.transport.messages import RecordState, ReplayState, Status
 
 SILENT_MARK = "**SILENT**"  # plain text: headless and minimal browsers lack emoji fonts
 SATURATED_MARK = "*saturated*"

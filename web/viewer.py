@@ -26,9 +26,9 @@ import viser
 import zenoh
 
 from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.errors import UserError
-from margsuit.server.pose_service import CALIBRATION_WINDOW_S, SECOND_POSE_TIMEOUT_S
+from margsuit.server.transport import bus, messages
+from margsuit.errors import UserError
+from margsuit.server.pipeline.pose_service import CALIBRATION_WINDOW_S, SECOND_POSE_TIMEOUT_S
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 from margsuit.web import panel, shapes

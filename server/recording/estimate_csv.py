@@ -10,30 +10,21 @@ interrupted run (Ctrl-C: exit 130) leaves no partial file and an existing OUT.cs
 
 from __future__ import annotations
 
-import argparse
 import array
 import csv
 import math
 import os
-import sys
 from pathlib import Path
 from typing import IO
 
 import numpy as np
+from margsuit.estimator import make_bank
 
-from margsuit.estimator import DEFAULT_FILTER, FILTER_NAMES, make_bank
 from margsuit.errors import UserError
 
 INPUT_COLUMNS = ("time_s", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz")
 OUTPUT_COLUMNS = ("time_s", "qw", "qx", "qy", "qz")
 PARTIAL_SUFFIX = ".partial"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", type=Path, metavar="IN.csv", help="time_s,gx,gy,gz,ax,ay,az,mx,my,mz (rad/s, m/s^2, uT)")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.csv", help="time_s,qw,qx,qy,qz")
-    parser.add_argument("--filter", default=DEFAULT_FILTER, choices=FILTER_NAMES, help=f"filter (default {DEFAULT_FILTER})")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def read_samples(path: Path) -> np.ndarray:
@@ -136,33 +127,3 @@ def write_orientations(handle: IO[str], time_s: np.ndarray, q: np.ndarray) -> No
     writer.writerow(OUTPUT_COLUMNS)
     for t, row in zip(time_s, q):
         writer.writerow([repr(float(t)), *(repr(float(v)) if np.isfinite(v) else "nan" for v in row)])
-
-
-def main(args: argparse.Namespace) -> int:
-    check_output(args.input, args.output)
-    samples = read_samples(args.input)
-    handle = open_partial(args.output)
-    partial = Path(handle.name)
-    done = False
-    try:
-        q = estimate_rows(args.filter, samples, False if args.no_progress else None)
-        try:
-            write_orientations(handle, samples[:, 0], q)
-            handle.close()
-            os.replace(partial, args.output)
-        except OSError as error:
-            raise UserError(f"cannot write {args.output}: {error.strerror}") from None
-        done = True
-    except KeyboardInterrupt:
-        print(f"margsuit estimate: interrupted: {args.output} was not written", file=sys.stderr)
-        return 130
-    finally:
-        if not done:
-            handle.close()
-            try:
-                os.remove(partial)
-            except OSError:
-                pass
-    note = f" ({args.input} has only the header)" if len(samples) == 0 else ""
-    print(f"wrote {len(samples)} rows to {args.output} (filter {args.filter}){note}")
-    return 0

@@ -23,14 +23,18 @@ from typing import Any
 import msgspec
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from margsuit.estimator import quaternion
+from margsuit.server.recording.mcap_io import (
+    JSON_ENCODING,
+    message_type_of_key,
+    metadata_record,
+)
+from margsuit.server.transport import bus, messages
+from margsuit.skeleton.segments import PARENT_NAME
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 import margsuit
-from margsuit.estimator import quaternion
-from margsuit.server import bus, messages
-from margsuit.server.mcap_io import JSON_ENCODING, message_type_of_key, metadata_record
-from margsuit.skeleton.segments import PARENT_NAME
 
 log = logging.getLogger(__name__)
 
@@ -442,8 +446,9 @@ class RecorderService:
 def finished_message(path: str) -> tuple[int, str]:
     """The logging level and the line with which a run reports its recording at the end: a file
     that is not whole (the recorder stopped on an error) is said to be so, with the way to recover it."""
+    from margsuit.server.recording.mcap_io import open_recording
+
     from margsuit.errors import UserError
-    from margsuit.server.mcap_io import open_recording
 
     try:
         with open_recording(path) as recording:

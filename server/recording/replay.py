@@ -8,7 +8,7 @@ catch up. ``speed`` 0 sends as fast as the bus takes it. Commands on
 at ``STATE_HZ``. Control keys and per-suit commands of the recording are not replayed (they
 are requests, and would start or stop things in the live session), nor the Foxglove channels.
 ``reestimate``: only the raw streams go out, orientations and poses are computed here again
-(server/reestimate.py), a chunk at a time at speed 0 and a little ahead of the schedule
+(server/recording/reestimate.py), a chunk at a time at speed 0 and a little ahead of the schedule
 otherwise (the results depend on the file alone); with the banks in a process of their own, at
 speed 0 a few pieces of a chunk are submitted ahead of the one being sent. ``raw_only``: only the
 raw streams, the live pool estimates.
@@ -21,25 +21,29 @@ not put and its message not encoded: nobody would receive it.
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import collections
 import gc
 import logging
 import math
-import os
 import threading
 import time
 from typing import Any
 
 import msgspec
 import numpy as np
-
-from margsuit.server import bus, messages
-from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import JSON_ENCODING, McapFile, MessageBlock, is_control_key, open_recording
-from margsuit.server.reestimate import AHEAD, CALIBRATION, PIECE
+from margsuit.server.recording.mcap_io import (
+    JSON_ENCODING,
+    McapFile,
+    MessageBlock,
+    is_control_key,
+    open_recording,
+)
+from margsuit.server.recording.reestimate import AHEAD, CALIBRATION, PIECE
+from margsuit.server.transport import bus, messages
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+
+from margsuit.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +173,7 @@ class Replayer:
         self.raw_only = raw_only or reestimate
         self.reestimator = None
         if reestimate:
-            from margsuit.server.reestimate import reestimator_for
+            from margsuit.server.recording.reestimate import reestimator_for
 
             if not any(_stream(channel.topic) == "imu" for channel in contents.channels.values()):
                 self.recording.close()
@@ -649,7 +653,7 @@ def run_replay(
         replayer.run(stop if stop is not None else threading.Event())
 
 
-def _run_frozen(replayer: Replayer, stop: threading.Event) -> None:
+def run_until_stopped(replayer: Replayer, stop: threading.Event) -> None:
     """Run with what was set up moved out of the garbage collector's sight (as the run's stages do):
     a full collection over the modules and buffers takes 10-20 ms, a stall in the schedule."""
     gc.collect()
@@ -686,68 +690,3 @@ def suits_of(path: str) -> list[str]:
 
 
 # -- the command ------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE.mcap", help="the recording to replay")
-    parser.add_argument("--speed", type=float, default=1.0, help="1 = recorded timing, 0 = as fast as possible")
-    parser.add_argument("--loop", action="store_true", help="start again at the end")
-    parser.add_argument("--reestimate", action="store_true", help="compute orientations and poses from the raw imu again")
-    parser.add_argument("--filter", dest="filter_name", default=None, help="filter for --reestimate (default: the recorded one)")
-    parser.add_argument("--root", choices=("feet", "fixed"), default=None,
-                        help="for --reestimate: the avatar's root by foot contact or standing over the origin (default: as recorded, else feet)")
-    parser.add_argument("--headless", action="store_true", help="no browser viewer")
-    parser.add_argument("--host", default="127.0.0.1", help="viewer HTTP host (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=8080, help="viewer HTTP port (default 8080)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="join a Zenoh router or peer")
-    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="Zenoh listen endpoint")
-
-
-def main(args: argparse.Namespace) -> int:
-    path = args.file
-    if not os.path.exists(path):
-        raise UserError(f"recording {path} does not exist")
-    check_speed(args.speed)
-    if args.filter_name is not None:
-        from margsuit.estimator import FILTER_NAMES
-
-        if args.filter_name not in FILTER_NAMES:
-            raise UserError(f"unknown filter {args.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
-    stop = threading.Event()
-    listen = args.listen if args.listen is not None else [bus.LOOPBACK_ANY_PORT]
-    with bus.open_session(connect=args.connect, listen=listen) as session:
-        replayer = Replayer(
-            session,
-            path,
-            args.speed,
-            args.loop,
-            reestimate=args.reestimate,
-            hold_at_end=not args.headless,
-            filter_name=args.filter_name,
-            root=args.root,
-        )
-        with replayer:
-            try:
-                log.info("replaying %s (%.1f s, %d messages)", path, replayer.duration_s, replayer.recording.contents.message_count)
-                if args.headless:
-                    _run_frozen(replayer, stop)
-                else:
-                    from margsuit.web.viewer import Viewer
-
-                    suits = suits_of(path)
-                    with Viewer(session, suits, args.host, args.port, f"replay:{os.path.basename(path)}"):
-                        _run_frozen(replayer, stop)
-            except KeyboardInterrupt:
-                stop.set()
-            took = time.perf_counter() - replayer.started
-            how = f"stopped (Ctrl-C) at {replayer.position_ns * 1e-9:.1f} of {replayer.duration_s:.1f} s" if stop.is_set() else "finished"
-            log.info(
-                "replay %s: %d messages published (%d had no subscriber) in %.2f s",
-                how,
-                replayer.published,
-                replayer.unheard,
-                took,
-            )
-            if replayer.recording.damaged:
-                log.warning("%d damaged chunk(s) of %s were skipped (see above)", len(replayer.recording.damaged), path)
-    return 0

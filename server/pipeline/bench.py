@@ -6,7 +6,7 @@ of its slot and publishes it then, so one latency is pose arrival - the sample's
 that wakes late counts against the pipeline); the other takes the publication as the sample's
 arrival at the bench's imu subscriber (what the bus saw; the source's wake-up is not counted).
 Measured under normal and, where permitted,
-real-time stage scheduling (server/scheduling.py), in the same run. The baseline is the bare bus
+real-time stage scheduling (server/pipeline/scheduling.py), in the same run. The baseline is the bare bus
 (one hop of a message of the same size between two processes), measured in the same run, and
 the pipeline's figures are printed as ratios to it. Capacity: the largest number of simulated
 suits (15 sensors at 100 Hz) whose every sample becomes an orientation and every tick a pose,
@@ -25,11 +25,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from margsuit.errors import UserError
-from margsuit.server import bus, messages, scheduling
-from margsuit.server.messages import ImuSample, Orientation, Pose
-from margsuit.server.run import Pipeline, RunConfig
+from margsuit.server.pipeline import scheduling
+from margsuit.server.pipeline.config import RunConfig
+from margsuit.server.pipeline.supervisor import Pipeline
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import ImuSample, Orientation, Pose
 
 REALTIME_P99_S = 0.100
 WARMUP_S = 2.0
@@ -215,29 +215,8 @@ def _percentiles(values) -> tuple[float, float, float]:
     return float(np.percentile(values, 50)), float(np.percentile(values, 99)), float(values.max())
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--duration", type=float, default=8.0, help="measured seconds per run (default 8)")
-    parser.add_argument("--suits", type=int, nargs="*", default=[1, 2, 4, 6, 8, 10, 12],
-                        help="suit counts to try for the capacity (default 1 2 4 6 8 10 12)")
-    parser.add_argument("--workers", type=int, default=2, help="estimator workers (default 2)")
-    parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
-                        help="stage scheduling of the capacity runs (default auto, as `margsuit run`)")
-    parser.add_argument("--only", choices=("latency", "capacity"), help="run only this part (default both)")
-
-
-def _check(args: argparse.Namespace) -> None:
-    """Bad bench arguments as one line each (UserError), before anything starts."""
-    if not args.duration > 0:
-        raise UserError(f"--duration must be a positive number of seconds, got {args.duration:g}")
-    if args.workers < 1:
-        raise UserError(f"--workers must be at least 1 for the bench (it runs its own workers), got {args.workers}")
-    bad = [suits for suits in args.suits if suits < 1]
-    if bad:
-        raise UserError(f"--suits takes suit counts of at least 1, got {' '.join(map(str, bad))}")
-
-
-def main(args: argparse.Namespace) -> int:
-    _check(args)
+def run_bench(args: argparse.Namespace) -> int:
+    """Latency, then capacity (``args``: the bench command's options), printed as it goes."""
     # The bench's own subscriber is measuring equipment: it runs at real-time priority where
     # permitted (its delays are then not counted as the pipeline's); the stages it starts
     # begin at normal scheduling and take the policy of their run.

@@ -12,7 +12,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from margsuit.server import messages
+from margsuit.server.transport import messages
 
 SILENT_AFTER_S = 0.4  # s without a sample before a sensor is reported silent (+ <= 0.5 s to the next status)
 RATE_WINDOW = 4  # snapshot intervals the rate is averaged over

@@ -1,7 +1,7 @@
 """An estimator worker: runs the filters of the segments assigned to it, batched.
 
 A worker announces itself with a liveliness token; all workers see the same live set and the
-same sensors (from ``margsuit/*/status``) and compute the same assignment (server/pool.py).
+same sensors (from ``margsuit/*/status``) and compute the same assignment (server/pipeline/pool.py).
 Samples of its segments arrive on ``margsuit/<suit>/imu/<segment>``, are queued by the Zenoh
 callbacks, and are processed in batches by one thread: one ``bank.update`` per round, then
 ``margsuit/<suit>/orientation/<segment>`` is published for every sample. A segment taken over
@@ -10,11 +10,9 @@ from a dead worker restarts from the Gauss-Newton quaternion of its next sample.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import queue
-import signal
 import socket
 import threading
 import time
@@ -23,12 +21,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-
 from margsuit.estimator import FILTER_NAMES, make_bank
-from margsuit.server import bus, messages, scheduling
+from margsuit.server.pipeline import scheduling
+from margsuit.server.pipeline.pool import assign
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import (
+    ImuSample,
+    Orientation,
+    Status,
+    WorkerHealth,
+)
+
 from margsuit.errors import UserError
-from margsuit.server.messages import ImuSample, Orientation, Status, WorkerHealth
-from margsuit.server.pool import assign
 
 log = logging.getLogger("margsuit.worker")
 
@@ -327,33 +331,3 @@ def run_worker(connect: list[str], listen: list[str], filter_name: str, stop, wo
     """Open a session, run a worker until ``stop`` (a threading or multiprocessing Event) is set."""
     with bus.open_session(connect=connect, listen=listen) as session, bus.watch_connections(session, connect, log):
         Worker(session, filter_name, worker_id).run(stop)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint of the session to join, e.g. tcp/192.168.1.10:7447")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint to listen on (default: the interface that reaches --connect, any port); "
-                             "without --connect, wait there for `margsuit run --connect`")
-    parser.add_argument("--filter", default="marins", help=f"filter to run (default marins)")
-    parser.add_argument("--id", default=None, help="worker id (default: host-pid-random)")
-    parser.add_argument("--priority", default="auto", choices=scheduling.POLICIES,
-                        help="scheduling: auto (real-time when the OS permits), realtime, normal (default auto)")
-
-
-def main(args: argparse.Namespace) -> int:
-    if not args.connect and not args.listen:
-        raise UserError("give --connect ENDPOINT (the run to join) or --listen ENDPOINT (for `run --connect`)")
-    # A worker does not know its load: auto is real time (a worker's share of a light pipeline).
-    policy = scheduling.apply(scheduling.resolve(args.priority))  # before the session's threads start
-    log.info("worker at %s scheduling", policy)
-    stop = threading.Event()
-    # SIGTERM (a service manager, `kill`) leaves the pool as Ctrl-C does: segments released, exit 0.
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        run_worker(args.connect, args.listen or [bus.listen_towards(args.connect)], args.filter, stop, args.id)
-    except KeyboardInterrupt:
-        stop.set()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    return 0

@@ -20,11 +20,17 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import serial
+from margsuit.server.acquisition.health import SATURATION_FLAGS
+from margsuit.server.acquisition.protocol import (
+    FLAG_MAG_INVALID,
+    Frame,
+    Line,
+    ParserCounters,
+    StreamParser,
+)
+from margsuit.server.transport import messages
 
-from margsuit.server import messages
-from margsuit.server.errors import UserError
-from margsuit.server.health import SATURATION_FLAGS
-from margsuit.server.protocol import FLAG_MAG_INVALID, Frame, Line, ParserCounters, StreamParser
+from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.serial")
 
@@ -240,7 +246,12 @@ def _damage_since(before: ParserCounters, now: ParserCounters) -> str:
 
 def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threading.Event) -> None:
     """Read one hub from ``spec.port`` and publish its samples and status for ``suit``."""
-    from margsuit.server.acquisition import STATUS_PERIOD_S, _declare_channels, _undeclare, publish_status
+    from margsuit.server.acquisition.channels import (
+        STATUS_PERIOD_S,
+        declare_channels,
+        publish_status,
+        undeclare,
+    )
 
     events: list[str] = []
 
@@ -251,7 +262,7 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
     reader = SerialReader(spec.port, spec.baud, stop, on_event)
     port = reader.open_first()
     source = str(spec)
-    channels = _declare_channels(session, suit, mapping, truth=False)
+    channels = declare_channels(session, suit, mapping, truth=False)
     channels.health.listed_before_seen = False
     publisher_of = {index: channels.imu[i] for i, index in enumerate(sorted(mapping))}
     parser = StreamParser()
@@ -312,4 +323,4 @@ def run_serial(session, spec, suit: str, mapping: dict[int, str], stop: threadin
                 publish_status(channels, source, events, now=now)
                 events.clear()
     finally:
-        _undeclare([channels])
+        undeclare([channels])

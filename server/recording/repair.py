@@ -1,6 +1,6 @@
 """``margsuit repair FILE``: a recording cut short (kill -9, power loss) made whole again.
 
-Everything up to the last complete chunk is read (server/mcap_io.py; a damaged chunk on the way
+Everything up to the last complete chunk is read (server/recording/mcap_io.py; a damaged chunk on the way
 is left out) and written to a new, finished MCAP file (summary, indexes, footer), so that every
 MCAP tool opens it. By default the file is repaired in place and the original kept next to it
 as ``FILE.orig`` (``FILE.orig.1``, ... when that exists: a backup is never overwritten). A file
@@ -9,16 +9,14 @@ that cannot be written leaves the input as it was and no partial output.
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
+from margsuit.server.recording.mcap_io import MAGIC, McapFile, open_recording
 from mcap.writer import CompressionType, Writer
 
 import margsuit
-from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import MAGIC, McapFile, open_recording
+from margsuit.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -42,7 +40,7 @@ def _same_file(path: str, output: str) -> bool:
         return False
 
 
-def _remove(path: str) -> None:
+def remove_partial(path: str) -> None:
     """Remove a partial output: a regular file only (never a device such as /dev/full)."""
     try:
         if os.path.isfile(path) and not os.path.islink(path):
@@ -67,10 +65,10 @@ def repair(path: str, output: str, recording: McapFile | None = None) -> RepairR
             with stream:
                 count, channels = _copy(recording, stream)
         except OSError as error:
-            _remove(output)
+            remove_partial(output)
             raise UserError(f"cannot write {output}: {error.strerror or error} (nothing was written; {path} is unchanged)") from None
         except BaseException:
-            _remove(output)
+            remove_partial(output)
             raise
         damaged = list(recording.damaged.values())
         return RepairReport(
@@ -131,13 +129,7 @@ def _messages_with_channels(recording):
                 yield channel, schemas.get(channel.schema_id), record
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE.mcap", help="the recording to recover")
-    parser.add_argument("-o", "--output", default=None, metavar="OUT.mcap", help="write here instead of repairing in place")
-    parser.add_argument("--force", action="store_true", help="rewrite a file that is already complete")
-
-
-def _free_name(base: str) -> str:
+def free_backup_name(base: str) -> str:
     """``base``, or ``base.1``, ``base.2``, ... : the first that does not exist (a backup is never overwritten)."""
     name, n = base, 0
     while os.path.lexists(name):
@@ -146,7 +138,7 @@ def _free_name(base: str) -> str:
     return name
 
 
-def _needs_repair(recording: McapFile) -> bool:
+def needs_repair(recording: McapFile) -> bool:
     """Whether the file lacks a trustworthy summary or footer, or holds a damaged chunk (read whole)."""
     if not recording.contents.complete:
         return True
@@ -154,52 +146,3 @@ def _needs_repair(recording: McapFile) -> bool:
     walked = recording.scan(summary=False)  # opens every chunk: finds the damaged ones
     recording.contents = summary
     return not walked.complete or bool(recording.damaged)
-
-
-def main(args: argparse.Namespace) -> int:
-    path = args.file
-    if not os.path.exists(path):
-        raise UserError(f"recording {path} does not exist")
-    if os.path.isdir(path):
-        raise UserError(f"{path} is a folder, not a recording")
-    if args.output is not None and os.path.isdir(args.output):
-        raise UserError(f"-o {args.output} is a folder: give the name of the repaired file")
-    recording = open_recording(path)
-    try:
-        needed = _needs_repair(recording)
-    except BaseException:
-        recording.close()
-        raise
-    if not needed and not args.force and args.output is None:
-        recording.close()
-        print(f"{path} is complete: nothing to repair")
-        return 0
-    temporary = args.output if args.output is not None else f"{path}.repairing"
-    try:
-        report = repair(path, temporary, recording)
-    except KeyboardInterrupt:
-        print(f"margsuit repair: interrupted: nothing was written ({path} is unchanged)", file=sys.stderr)
-        return 130
-    if args.output is None:
-        backup = _free_name(f"{path}.orig")
-        try:
-            os.replace(path, backup)
-        except OSError as error:
-            _remove(temporary)
-            raise UserError(f"cannot keep the original as {backup}: {error.strerror or error} ({path} is unchanged)") from None
-        try:
-            os.replace(temporary, path)
-        except OSError as error:
-            raise UserError(f"cannot move the repaired {temporary} to {path}: {error.strerror or error} (the original is {backup})") from None
-        report = replace(report, output=path)
-        print(f"original kept as {backup}")
-    if not report.was_complete:
-        state = f"was cut short ({report.lost_bytes} unreadable bytes at its end)"
-    elif report.lost_bytes:
-        state = f"had a damaged end ({report.lost_bytes} unreadable bytes)"
-    else:
-        state = "was complete"
-    if report.damaged_chunks:
-        state += f" and had {report.damaged_chunks} damaged chunk(s) ({report.damaged_bytes} bytes), left out: their messages are lost"
-    print(f"{report.source} {state}: wrote {report.messages} messages on {report.channels} channels to {report.output}")
-    return 0

@@ -39,11 +39,16 @@ from typing import Any
 
 import msgspec
 import numpy as np
-
-from margsuit.server import messages
-from margsuit.server.errors import UserError
-from margsuit.server.messages import CalibrationRecord, ImuSample, Orientation, Pose
+from margsuit.server.transport import messages
+from margsuit.server.transport.messages import (
+    CalibrationRecord,
+    ImuSample,
+    Orientation,
+    Pose,
+)
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+
+from margsuit.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -849,7 +854,7 @@ def reestimator_for(recording: Any, filter_name: str | None = None, calibration:
                     root: str | None = None) -> Reestimator:
     """A Reestimator set up from a scanned recording (body, filter, root placement and calibration
     metadata); ``parallel`` None: the banks in a process of their own when ``can_run_in_parallel``."""
-    from margsuit.server.mcap_io import metadata_values
+    from margsuit.server.recording.mcap_io import metadata_values
 
     metadata = {name: metadata_values(values) for name, values in recording.contents.metadata.items()}
     configuration = metadata.get("configuration") or metadata.get("config") or {}

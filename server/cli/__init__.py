@@ -15,12 +15,12 @@ import sys
 from margsuit import __version__
 from margsuit.errors import UserError
 
-# command -> (module in margsuit.server, one-line help)
+# command -> (module in margsuit.server.cli, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "live tracking with the browser viewer (default: a simulated suit)"),
     "replay": ("replay", "republish a recorded MCAP session on the bus"),
     "export": ("export", "export a recording to CSV or BVH"),
-    "estimate": ("estimate_cmd", "run a filter over a CSV recording of one sensor"),
+    "estimate": ("estimate", "run a filter over a CSV recording of one sensor"),
     "worker": ("worker", "an estimator worker that joins a pool"),
     "bench": ("bench", "the performance benchmark"),
     "emulate": ("emulate", "a serial hub emulator writing the wire protocol to a port"),
@@ -32,12 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="margsuit", description="Real-time body-suit tracking server.")
     parser.add_argument("--version", action="version", version=f"margsuit {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    # The global options are accepted after the command too (SUPPRESS: absent there, the global one stands).
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    wanted = sys.argv[1] if len(sys.argv) > 1 else None
+    wanted = next((word for word in sys.argv[1:] if word in COMMANDS), None)
     for name, (module_name, help_text) in COMMANDS.items():
-        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        command_parser = sub.add_parser(name, help=help_text, description=help_text, parents=[common])
         # Only the command that runs imports its module (and its dependencies).
-        if name == wanted or wanted in (None, "-h", "--help"):
+        if name == wanted or wanted is None:
             module = _load(module_name)
             if module is not None:
                 module.add_arguments(command_parser)
@@ -46,9 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _load(module_name: str):
     try:
-        return importlib.import_module(f"margsuit.server.{module_name}")
+        return importlib.import_module(f"margsuit.server.cli.{module_name}")
     except ModuleNotFoundError as error:
-        if error.name == f"margsuit.server.{module_name}":
+        if error.name == f"margsuit.server.cli.{module_name}":
             return None
         raise
 

@@ -24,13 +24,13 @@ from typing import Any, NamedTuple
 import msgspec
 import numpy as np
 import zstandard
+from margsuit.server.transport import messages
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
-from margsuit.server import messages
-from margsuit.server.errors import UserError
+from margsuit.errors import UserError
 
 log = logging.getLogger(__name__)
 

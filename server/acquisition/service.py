@@ -13,19 +13,24 @@ import logging
 import re
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-
-from margsuit.server import bus, messages
-from margsuit.server.errors import UserError
-from margsuit.server.health import SATURATION_FLAGS, SensorHealthTracker
+from margsuit.server.acquisition.channels import (
+    STATUS_PERIOD_S,
+    declare_channels,
+    publish_status,
+    undeclare,
+)
+from margsuit.server.acquisition.health import SATURATION_FLAGS
+from margsuit.server.transport import messages
 from margsuit.skeleton.segments import SEGMENTS
+
+from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.acquisition")
 
 DEFAULT_BAUD = 921600  # 15 sensors x 100 Hz of binary frames need ~580 kbit/s
 MAX_BAUD = 2**31 - 1  # termios takes the rate as a C int
-STATUS_PERIOD_S = 0.5  # s, 2 Hz status
 SIMULATION_BLOCK_S = 0.5  # s of samples simulated per numpy call (the per-call cost dominates small blocks)
 MAX_LAG_S = 1.0  # s behind schedule before the simulator drops samples to catch up
 
@@ -131,63 +136,11 @@ def run_acquisition(
             raise UserError(f"--rate must be positive (got {rate_hz})")
         run_simulation(session, suits, rate_hz, seed, stop, simulator_params)
     elif spec.kind == "serial":
-        from margsuit.server.serial_source import run_serial
+        from margsuit.server.acquisition.serial_source import run_serial
 
         run_serial(session, spec, suits[0], check_mapping(mapping or default_mapping()), stop)
     else:
-        raise UserError(f"source {spec} is not an acquisition source (replay runs in margsuit.server.replay)")
-
-
-@dataclass
-class _SuitChannels:
-    suit: str
-    imu: list
-    truth: list
-    status: object
-    health: SensorHealthTracker
-    status_seq: int = 0
-    truth_wanted: list = field(default_factory=list)  # per segment: a subscriber matches its truth key
-    listeners: list = field(default_factory=list)
-
-
-def _declare_channels(session, suit: str, segments: dict[int, str], truth: bool) -> _SuitChannels:
-    names = [segments[i] for i in sorted(segments)]
-    channels = _SuitChannels(
-        suit=suit,
-        imu=[bus.publisher(session, bus.imu_key(suit, name)) for name in names],
-        truth=[bus.publisher(session, bus.truth_key(suit, name)) for name in names] if truth else [],
-        status=bus.publisher(session, bus.status_key(suit)),
-        health=SensorHealthTracker(dict(segments)),
-    )
-    # Truth is encoded and sent only while someone subscribes to it (the viewer, a recording).
-    channels.truth_wanted = [publisher.matching_status.matching for publisher in channels.truth]
-    for index, publisher in enumerate(channels.truth):
-        def on_matching(matching: bool, _index=index) -> None:
-            channels.truth_wanted[_index] = matching
-
-        channels.listeners.append(bus.matching_listener(publisher, on_matching))
-    return channels
-
-
-def publish_status(channels: _SuitChannels, source: str, events: list[str] = (), now: float | None = None) -> None:
-    rows, health_events = channels.health.snapshot(now)
-    status = messages.Status(
-        t_ns=time.time_ns(), seq=channels.status_seq, source=source, sensors=rows,
-        events=[*events, *health_events],
-    )
-    channels.status_seq += 1
-    channels.status.put(messages.encode(status))
-    for event in health_events:
-        log.info("%s: %s", channels.suit, event)
-
-
-def _undeclare(channels: list[_SuitChannels]) -> None:
-    for suit in channels:
-        for publisher in (*suit.listeners, *suit.imu, *suit.truth, suit.status):
-            try:
-                publisher.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        raise UserError(f"source {spec} is not an acquisition source (replay runs in margsuit.server.recording.replay)")
 
 
 def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: threading.Event, params=None) -> None:
@@ -198,12 +151,12 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
     """
     import dataclasses
 
-    from margsuit.server.simulator import Simulator, SimulatorParams
+    from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 
     segments = dict(enumerate(SEGMENTS))
     params = dataclasses.replace(params or SimulatorParams(), rate_hz=rate_hz)
     simulators = [Simulator(params, seed=seed, person=k) for k in range(len(suits))]
-    channels = [_declare_channels(session, suit, segments, truth=True) for suit in suits]
+    channels = [declare_channels(session, suit, segments, truth=True) for suit in suits]
     period_ns = round(1e9 / rate_hz)
     block_size = max(1, round(rate_hz * SIMULATION_BLOCK_S))
     buffers: list[collections.deque] = [collections.deque() for _ in suits]
@@ -268,4 +221,4 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
                 for suit in channels:
                     publish_status(suit, "sim", now=now)
     finally:
-        _undeclare(channels)
+        undeclare(channels)

@@ -13,14 +13,11 @@ frames rather than blocking the hub.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import errno
 import logging
 import os
 import select
-import signal
-import sys
 import threading
 import time
 import tty
@@ -29,10 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from margsuit.server import protocol
-from margsuit.server.errors import UserError
+from margsuit.server.acquisition import protocol
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+
+from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.emulate")
 
@@ -58,7 +55,7 @@ class HubSample:
 
 
 def simulated_samples(rate_hz: float, seed: int, segments: list[str], six_axis: bool) -> Iterator[HubSample]:
-    from margsuit.server.simulator import Simulator, SimulatorParams
+    from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 
     simulator = Simulator(SimulatorParams(rate_hz=rate_hz), seed=seed)
     indices = np.array([INDEX[name] for name in segments])
@@ -121,8 +118,8 @@ def _npz_samples(path: Path, segments: list[str]) -> tuple[list[HubSample], floa
 
 def _mcap_samples(path: Path, segments: list[str]) -> tuple[list[HubSample], float]:
     """The raw imu samples of the first suit of a margsuit recording, one hub sample per t_ns."""
-    from margsuit.server import messages
-    from margsuit.server.mcap_io import decode_json, open_recording
+    from margsuit.server.recording.mcap_io import decode_json, open_recording
+    from margsuit.server.transport import messages
 
     wanted = set(segments)
     rows: dict[int, list[tuple[int, int, list[float]]]] = {}
@@ -296,68 +293,3 @@ def emulate(writer: PortWriter, samples, rate_hz: float, text: bool, stop: threa
         if not loop:
             return sent
         offset_s += last_t + 1.0 / rate_hz
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("port", metavar="PORT", help="serial device, 'pty' or 'pty:LINK' (a pseudo-terminal, symlinked at LINK)")
-    parser.add_argument("--source", default="sim", help="sim, FILE.npz (full-body layout), FILE.csv (one sensor) or FILE.mcap (a recording) (default sim)")
-    parser.add_argument("--rate", type=float, default=100.0, help="simulator sample rate, Hz (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
-    parser.add_argument("--format", choices=("binary", "text"), default="binary", help="wire framing (default binary)")
-    parser.add_argument("--baud", type=int, default=921600, help="baud rate of a real serial port (default 921600)")
-    parser.add_argument("--segments", default="", help="comma-separated segments to send (default all)")
-    parser.add_argument("--six-axis", action="store_true", help="simulate 6-axis sensors (no magnetometer)")
-    parser.add_argument("--index", type=int, default=0, help="hub index of the sensor of a CSV file (default 0)")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of samples")
-    parser.add_argument("--loop", action="store_true", help="repeat a file source")
-    parser.add_argument("--no-wait", action="store_true",
-                        help="on a pty, start at once instead of when a reader opens it (so it sees the N-pose)")
-
-
-def _segments(text: str) -> list[str]:
-    if not text.strip():
-        return list(SEGMENTS)
-    names = [name.strip() for name in text.split(",") if name.strip()]
-    unknown = [name for name in names if name not in INDEX]
-    if unknown:
-        raise UserError(f"unknown segment(s) {', '.join(unknown)}; known: {', '.join(SEGMENTS)}")
-    return names
-
-
-def main(args) -> int:
-    segments = _segments(args.segments)
-    if not args.rate > 0:
-        raise UserError(f"--rate must be positive (got {args.rate})")
-    if not 0 <= args.index <= 255:
-        raise UserError(f"--index must be 0..255 (got {args.index})")
-    if args.duration is not None and not args.duration > 0:
-        raise UserError(f"--duration must be positive (got {args.duration})")
-    if args.source == "sim":
-        samples, rate_hz = simulated_samples(args.rate, args.seed, segments, args.six_axis), args.rate
-        loop = False
-    else:
-        samples, rate_hz = file_samples(Path(args.source), segments, args.index)
-        loop = args.loop
-    writer = PortWriter(args.port, args.baud)
-    stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        print(f"emulating a hub on {writer.link or writer.path}"
-              + (f" -> {writer.path}" if writer.link else "")
-              + f" ({args.format}, {rate_hz:g} Hz); read it with: margsuit run --source serial:{writer.link or writer.path}",
-              flush=True)
-        if writer.is_pty and not args.no_wait:
-            print("waiting for a reader to open the port", flush=True)
-            if not writer.wait_for_reader(stop):
-                return 0
-        sent = emulate(writer, samples, rate_hz, args.format == "text", stop, args.duration, loop)
-        stop.wait(LINGER_S)  # closing a pty discards what its reader has not read yet
-    except KeyboardInterrupt:
-        sent = None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        writer.close()
-    if sent is not None:
-        log.info("sent %d hub samples (%d dropped: nobody was reading)", sent, writer.dropped)
-    print(f"emulator stopped: {writer.written} written, {writer.dropped} dropped", file=sys.stderr, flush=True)
-    return 0

@@ -27,9 +27,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-
-from margsuit.server import bus, messages, scheduling
-from margsuit.server.messages import CalibrationRecord, Command, Orientation, Pose
+from margsuit.server.pipeline import scheduling
+from margsuit.server.transport import bus, messages
+from margsuit.server.transport.messages import (
+    CalibrationRecord,
+    Command,
+    Orientation,
+    Pose,
+)
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import (
     Calibration,
@@ -39,7 +44,13 @@ from margsuit.skeleton.calibration import (
     calibrate_two_pose,
     parse_flow,
 )
-from margsuit.skeleton.posture import ANGLE_NAMES, IN_PLACE_CALIBRATIONS, ROOTS, FootContact, compute_postures
+from margsuit.skeleton.posture import (
+    ANGLE_NAMES,
+    IN_PLACE_CALIBRATIONS,
+    ROOTS,
+    FootContact,
+    compute_postures,
+)
 from margsuit.skeleton.segments import INDEX, SEGMENTS
 
 log = logging.getLogger("margsuit.pose")
@@ -206,7 +217,7 @@ class PoseService:
                 log.exception("orientations dropped on an error")
                 continue
             if emitted and self._realtime:
-                os.sched_yield()  # let the stages that feed us run (server/worker.py)
+                os.sched_yield()  # let the stages that feed us run (server/pipeline/worker.py)
 
     def _route(self, key: str) -> tuple[str, int] | None:
         route = self._routes.get(key, False)

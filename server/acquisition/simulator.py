@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from margsuit.estimator import quaternion as quat
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.kinematics import forward_kinematics

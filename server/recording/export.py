@@ -11,22 +11,25 @@ temporary names and renamed into place at the end: an export that fails or is in
 
 from __future__ import annotations
 
-import argparse
 import csv
 import logging
 import os
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
-
-from margsuit.server import messages
-from margsuit.server.errors import UserError
-from margsuit.server.mcap_io import JSON_ENCODING, McapFile, metadata_values, open_recording
+from margsuit.server.recording.mcap_io import (
+    JSON_ENCODING,
+    McapFile,
+    metadata_values,
+    open_recording,
+)
+from margsuit.server.transport import messages
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+
+from margsuit.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -254,7 +257,7 @@ def bvh_paths(out: str, suits: list[str]) -> dict[str, Path]:
 
 def export_bvh(path: str, out: str, show_progress: bool | None = None) -> dict[str, Path]:
     """Write one BVH per suit from the pose stream; returns the file of each suit."""
-    from margsuit.server.reestimate import body_of
+    from margsuit.server.recording.reestimate import body_of
     from margsuit.skeleton.bvh import write_bvh
 
     with open_recording(path) as recording:
@@ -297,35 +300,3 @@ def export_bvh(path: str, out: str, show_progress: bool | None = None) -> dict[s
 
 
 # -- the command ------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE.mcap", help="the recording")
-    parser.add_argument("--format", required=True, choices=("csv", "bvh"), help="csv: one file per segment; bvh: one per suit")
-    parser.add_argument("-o", "--output", required=True, metavar="PATH", help="folder (csv, bvh) or file.bvh")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def main(args: argparse.Namespace) -> int:
-    if not os.path.exists(args.file):
-        raise UserError(f"recording {args.file} does not exist")
-    if os.path.isdir(args.file):
-        raise UserError(f"{args.file} is a folder, not a recording")
-    out = args.output
-    if os.path.exists(out) and not os.path.isdir(out) and not (args.format == "bvh" and out.lower().endswith(".bvh")):
-        hint = "a folder" if args.format == "csv" else "a folder or a file name ending in .bvh"
-        raise UserError(f"-o {out} is an existing file: give {hint}")
-    show = False if args.no_progress else None
-    try:
-        if args.format == "csv":
-            counts = export_csv(args.file, out, show)
-            suits = sorted({suit for suit, _ in counts})
-            print(f"wrote {len(counts)} CSV files ({sum(counts.values())} rows) for {', '.join(suits)} under {out}")
-        else:
-            targets = export_bvh(args.file, out, show)
-            for suit, target in sorted(targets.items()):
-                print(f"wrote {target} ({suit})")
-    except KeyboardInterrupt:
-        print("margsuit export: interrupted: nothing was written (no partial file left)", file=sys.stderr)
-        return 130
-    return 0

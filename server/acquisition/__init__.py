@@ -1,0 +1,1 @@
+"""Acquisition: the serial hub (wire protocol, reader, emulator), the simulator and sensor health."""

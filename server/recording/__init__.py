@@ -1,0 +1,1 @@
+"""Sessions as files: MCAP recording, replay, re-estimation, export and repair; CSV estimation."""
