@@ -7,7 +7,7 @@ import re
 import pytest
 
 
-def test_a_short_bench_prints_latency_and_capacity(run_cli):
+def test_a_short_bench_prints_latency_and_a_capacity_that_follows_its_rows(run_cli):
     result = run_cli("bench", "--duration", "1", "--suits", "1", timeout=180)
     assert result.returncode == 0, result.stderr[-2000:]
     out = result.stdout
@@ -19,8 +19,12 @@ def test_a_short_bench_prints_latency_and_capacity(run_cli):
     assert len(re.findall(r"bus  p50 [\d.]+ \([\d.]+x bus\)  p99 [\d.]+", out)) >= 1
     assert re.search(r"lost \d+ samples, \d+ poses", out)
     # one capacity row for 1 suit (1500 samples/s) and the verdict line
-    assert re.search(r"^\s+1\s+1500\s+\d+\s+\d+\s+[\d.]+\s+[\d.]+\s+(yes|no)$", out, re.MULTILINE)
-    assert re.search(r"capacity: [01] suits at 100 Hz", out)
+    row = re.search(r"^\s+1\s+1500\s+(\d+)\s+(\d+)\s+[\d.]+\s+([\d.]+)\s+(yes|no)$", out, re.MULTILINE)
+    assert row, out
+    lost_samples, lost_poses, lag_p99, verdict = int(row[1]), int(row[2]), float(row[3]), row[4]
+    # the verdict is what the row's figures say, and the capacity is the last suit count passed
+    assert verdict == ("yes" if lost_samples == lost_poses == 0 and lag_p99 <= 100.0 else "no")
+    assert re.search(rf"capacity: {1 if verdict == 'yes' else 0} suits at 100 Hz", out)
 
 
 @pytest.mark.parametrize(

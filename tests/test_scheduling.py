@@ -59,16 +59,21 @@ def _policies_while_running(endpoint: str, priority: str) -> dict[int, set[str]]
     return policies
 
 
-def test_realtime_stages_run_every_thread_under_sched_rr(endpoint, run_cli):
-    if not scheduling.realtime_permitted():
-        result = run_cli("run", "--headless", "--duration", "1", "--listen", endpoint, "--priority", "realtime")
-        assert result.returncode == 2
-        assert "real-time scheduling is not permitted" in result.stderr
-        assert "Traceback" not in result.stderr
-        return
+@pytest.mark.skipif(not scheduling.realtime_permitted(), reason="this machine does not permit SCHED_RR (root, CAP_SYS_NICE or an rtprio limit)")
+def test_realtime_stages_run_every_thread_under_sched_rr(endpoint):
     policies = _policies_while_running(endpoint, "realtime")
     assert len(policies) >= 5, policies  # recorder, pose, 2 workers, source
     assert all(seen == {"realtime"} for seen in policies.values()), policies
+
+
+def test_realtime_is_refused_in_one_line_where_the_os_does_not_permit_it(endpoint):
+    # setpriv drops CAP_SYS_NICE (the rtprio limit is 0 here), so even root may not use SCHED_RR
+    command = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", "--"]
+    command += margsuit_command("run", "--headless", "--duration", "1", "--listen", endpoint, "--priority", "realtime")
+    result = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "real-time scheduling is not permitted" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_normal_stages_stay_normal(endpoint):

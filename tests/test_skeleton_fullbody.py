@@ -148,7 +148,7 @@ def test_foot_contact_walks_the_avatar_at_a_walking_pace_and_sits_it_down(record
     walking = window(recording, 95.0, t[-1])
     steps = np.linalg.norm(np.diff(root[walking, :2], axis=0), axis=1)
     speed = steps.sum() / (t[walking][-1] - t[walking][0])
-    assert 0.5 < speed < 2.5, speed
+    assert 1.2 < speed < 1.6, speed  # about 1.4 m/s
     assert steps.max() < 0.25  # m in one frame of 40 ms
     # The lowest point of the feet is on the floor in every frame.
     points = contact_points(foot_points(body), quaternion.to_matrix_unit(q_E_B), positions)
