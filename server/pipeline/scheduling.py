@@ -7,16 +7,11 @@ Threads inherit the policy of the thread that creates them, so a stage asks befo
 its Zenoh session. The kernel keeps 5 % of every second for other tasks
 (/proc/sys/kernel/sched_rt_runtime_us), so a stage that runs away cannot lock the machine up.
 
-Measured (`margsuit bench`, 2 cores): at one suit at 200 Hz real-time stages cut the p99 from
-38-63 ms to 13-34 ms on a quiet machine and from 78 ms to 23-43 ms beside other jobs; but a
-pipeline near saturation lost hundreds of poses under SCHED_RR (a busy stage keeps its core for
-whole round-robin slices), against none or a few at normal priority. So ``auto`` asks for real
-time only while the pipeline is well below saturation (LIGHT_LOAD samples/s or fewer). With the
-stages' per-sample costs of session 3 (8 suits: the stages use ~80 % of one core of two), real
-time held 8-14 suits with zero loss and p99 lag 8-55 ms beside other jobs (load 3-7), where normal
-priority ranged from 18 ms to seconds; 18 suits saturate even at real time.
-Tried and dropped: ranking later stages higher (zenoh's runtime threads of a higher-ranked
-stage kept the lower ones off the cores: p99 got worse) and nice levels instead of SCHED_RR.
+Near saturation, though, a busy stage under SCHED_RR keeps its core for whole round-robin
+slices and the other stages fall behind (poses are lost), where normal priority would share the
+cores. So ``auto`` asks for real time only while the pipeline is well below saturation
+(LIGHT_LOAD samples/s or fewer). All stages share one priority: a higher-ranked stage's Zenoh
+threads would keep the lower ones off the cores.
 
 Policies: ``auto`` (real-time for a light pipeline when permitted: root, CAP_SYS_NICE or an
 rtprio limit; else normal), ``realtime`` (required: an error when not permitted), ``normal``.

@@ -19,16 +19,21 @@ from typing import IO
 
 import numpy as np
 from margsuit.estimator import make_bank
+from margsuit.server.recording.csvtext import format_rows, parse_file
 
 from margsuit.errors import UserError
 
 INPUT_COLUMNS = ("time_s", "gx", "gy", "gz", "ax", "ay", "az", "mx", "my", "mz")
 OUTPUT_COLUMNS = ("time_s", "qw", "qx", "qy", "qz")
 PARTIAL_SUFFIX = ".partial"
+WRITE_BLOCK = 65536  # rows formatted at once (bounds the text held in memory)
 
 
 def read_samples(path: Path) -> np.ndarray:
     """The input as an (N, 10) float array, NaN for empty cells; UserError naming the bad line."""
+    fast = _read_plain(path)
+    if fast is not None:
+        return fast
     try:
         handle = open(path, newline="", encoding="utf-8")
     except OSError as error:
@@ -73,6 +78,25 @@ def read_samples(path: Path) -> np.ndarray:
         except UnicodeDecodeError:
             raise UserError(f"{path} is not a UTF-8 text file") from None
     return np.frombuffer(rows, dtype=float).reshape(-1, len(INPUT_COLUMNS))
+
+
+def _read_plain(path: Path) -> np.ndarray | None:
+    """The whole table at once when every cell is a plain number and the times go forward; None
+    otherwise (empty magnetometer cells, a bad line: the line-by-line reader handles and names it)."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            header = handle.readline()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if [cell.strip() for cell in header.split(",")] != list(INPUT_COLUMNS):
+        return None
+    rows = parse_file(path, len(INPUT_COLUMNS))
+    if rows is None or rows.shape[0] == 0:
+        return None
+    time_s = rows[:, 0]
+    if not np.isfinite(time_s).all() or np.count_nonzero(np.diff(time_s) < 0):
+        return None
+    return rows
 
 
 def check_output(input_path: Path, output: Path) -> None:
@@ -123,7 +147,8 @@ def estimate_rows(name: str, samples: np.ndarray, show_progress: bool | None = N
 
 
 def write_orientations(handle: IO[str], time_s: np.ndarray, q: np.ndarray) -> None:
-    writer = csv.writer(handle)
-    writer.writerow(OUTPUT_COLUMNS)
-    for t, row in zip(time_s, q):
-        writer.writerow([repr(float(t)), *(repr(float(v)) if np.isfinite(v) else "nan" for v in row)])
+    """time_s to the nanosecond, q to 1e-12 (its float rounding is ~1e-16), NaN as ``nan``."""
+    handle.write(",".join(OUTPUT_COLUMNS) + "\n")
+    for begin in range(0, time_s.shape[0], WRITE_BLOCK):
+        block = slice(begin, begin + WRITE_BLOCK)
+        handle.write(format_rows([time_s[block], *q[block].T], [9, 12, 12, 12, 12]).decode("ascii"))
