@@ -221,7 +221,7 @@ def calibrate(
     a heading reset does not repair; calibrate_two_pose and calibrate_hinges need no heading.
     Segments whose samples are all NaN stay uncalibrated.
     """
-    mean, present = _still_mean(q_E_S, gyr, pose)
+    mean, present = still_mean(q_E_S, gyr, pose)
     q_E_B = quaternion.multiply(about_z(heading_rad), reference_pose(pose))
     q_S_B = np.where(present[:, None], quaternion.multiply(quaternion.conjugate(mean), q_E_B), quaternion.IDENTITY)
     heading = np.tile(about_z(-heading_rad), (COUNT, 1))
@@ -243,8 +243,8 @@ def calibrate_two_pose(
     """
     if second not in SECOND_POSES:
         raise CalibrationError(f"unknown second calibration pose {second!r}; use one of {', '.join(SECOND_POSES)}")
-    first_mean, first_present = _still_mean(q_E_S_npose, gyr_npose, "npose")
-    second_mean, second_present = _still_mean(q_E_S_second, gyr_second, second)
+    first_mean, first_present = still_mean(q_E_S_npose, gyr_npose, "npose")
+    second_mean, second_present = still_mean(q_E_S_second, gyr_second, second)
     present = first_present & second_present
     turn = quaternion.multiply(quaternion.conjugate(first_mean), second_mean)  # q_S1_S2
     turn_vector = quaternion.to_rotation_vector(np.where(present[:, None], turn, quaternion.IDENTITY))
@@ -300,7 +300,7 @@ def calibrate_hinges(
     With ``every_joint`` False a joint that did not bend keeps the one-pose alignment with that
     heading instead of refusing the calibration (walking bends the knees, not always the elbows).
     """
-    first_mean, present = _still_mean(q_E_S_npose, gyr_npose, "npose")
+    first_mean, present = still_mean(q_E_S_npose, gyr_npose, "npose")
     motion = np.asarray(q_E_S_motion, dtype=float)
     if motion.ndim != 3 or motion.shape[1:] != (COUNT, 4) or motion.shape[0] < 10:
         raise CalibrationError(f"hinge calibration needs motion q_E_S shaped (samples >= 10, {COUNT}, 4), got {motion.shape}")
@@ -372,7 +372,7 @@ def _triad(primary_S: np.ndarray, secondary_S: np.ndarray, primary_B: np.ndarray
     return quaternion.from_matrix(R_S_B)
 
 
-def _still_mean(q_E_S: np.ndarray, gyr: np.ndarray | None, pose: str) -> tuple[np.ndarray, np.ndarray]:
+def still_mean(q_E_S: np.ndarray, gyr: np.ndarray | None, pose: str) -> tuple[np.ndarray, np.ndarray]:
     """Mean orientation (15, 4) of a still pose and which segments have data; refuses motion."""
     q_E_S = np.asarray(q_E_S, dtype=float)
     if q_E_S.ndim != 3 or q_E_S.shape[1:] != (COUNT, 4):

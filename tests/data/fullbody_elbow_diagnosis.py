@@ -67,10 +67,10 @@ for label, q in (("shipped", quat), ("margsuit 6-axis", own), ("gyroscopes only"
 # The elbow's two axes from the motion (flexion j1 fixed in the upper arm sensor, pronation j2 in
 # the forearm sensor, j1 . R(q_rel) j2 = 0 for a 2-DoF joint), from the first and the second half:
 # if the sensors kept their places on the bones the two halves would agree.
-from margsuit.skeleton.calibration import _still_mean  # noqa: E402
+from margsuit.skeleton.calibration import still_mean  # noqa: E402
 from margsuit.skeleton.segments import INDEX  # noqa: E402
 
-mean, _ = _still_mean(quat[standing], gyr[standing], "npose")
+mean, _ = still_mean(quat[standing], gyr[standing], "npose")
 calibration = calibrate_hinges(quat[standing], quat, gyr_npose=gyr[standing])
 for side in ("l", "r"):
     upper, fore = INDEX[f"upper_arm_{side}"], INDEX[f"forearm_{side}"]
