@@ -17,7 +17,7 @@ import pytest
 from margsuit.estimator import make_bank
 from margsuit.estimator import quaternion
 from margsuit.server.transport import bus, messages
-from margsuit.server.transport.messages import CalibrationRecord, Command, Orientation, Pose
+from margsuit.server.transport.messages import CalibrationRecord, CalibrationRefusal, Command, Orientation, Pose
 from margsuit.server.pipeline.pose_service import PoseService
 from margsuit.server.acquisition.simulator import STILL_S, Simulator, SimulatorParams
 from margsuit.skeleton.body import BodyModel
@@ -50,6 +50,7 @@ class Fed:
         self.session = session
         self.poses: dict[int, Pose] = {}
         self.records: list[CalibrationRecord] = []
+        self.refusals: list[CalibrationRefusal] = []
         self.lock = threading.Lock()
         self.service = PoseService(session, BodyModel.from_height(1.75), **service_args)
         self.publishers = [bus.publisher(session, bus.orientation_key("suit0", name)) for name in SEGMENTS]
@@ -59,6 +60,7 @@ class Fed:
         self.subscribers = [
             self.session.declare_subscriber(bus.pose_key("suit0"), self._on_pose),
             self.session.declare_subscriber(bus.calibration_key("suit0"), self._on_calibration),
+            self.session.declare_subscriber(bus.calibration_refusal_key("suit0"), self._on_refusal),
         ]
         self.service.__enter__()
         return self
@@ -77,10 +79,16 @@ class Fed:
         with self.lock:
             self.records.append(messages.decode(CalibrationRecord, sample.payload.to_bytes()))
 
-    def feed(self, data, rows: slice = slice(None)) -> None:
+    def _on_refusal(self, sample):
+        with self.lock:
+            self.refusals.append(messages.decode(CalibrationRefusal, sample.payload.to_bytes()))
+
+    def feed(self, data, rows: slice = slice(None), segments: tuple[str, ...] = SEGMENTS) -> None:
         for row in range(*rows.indices(data["t_ns"].shape[0])):
             t_ns = int(data["t_ns"][row])
             for index, publisher in enumerate(self.publishers):
+                if SEGMENTS[index] not in segments:
+                    continue
                 message = Orientation(t_ns=t_ns, seq=row, q=tuple(data["q"][row, index].tolist()), rate=(0.0, 0.0, 0.0), cov_trace=0.0)
                 publisher.put(messages.encode(message))
         last = int(data["t_ns"][rows][-1])
@@ -92,8 +100,8 @@ class Fed:
             time.sleep(0.01)
         raise AssertionError("the pose service never published the last fed tick")
 
-    def command(self, action: str, args: dict) -> None:
-        self.command_publisher.put(messages.encode(Command(t_ns=0, seq=0, action=action, args=args)))
+    def command(self, action: str, args: dict, request_id: str = "") -> None:
+        self.command_publisher.put(messages.encode(Command(t_ns=0, seq=0, action=action, args=args, request_id=request_id)))
         time.sleep(0.2)  # let the command reach the service before the next orientations
 
     def methods(self) -> list[str]:
@@ -139,6 +147,7 @@ def test_npose_then_a_few_steps_finds_the_facing_of_a_wearer_facing_anywhere(ses
     with Fed(session, calibrate_at_start="npose") as fed:
         fed.feed(data)
     assert fed.methods() == ["npose", "npose+hinges"]
+    assert fed.refusals == []
     # Calibrated at about 8.5 s (0.5 s settle, 1.5 s N-pose, 6 s of motion); the walk goes on to 12 s.
     when = walking(data, 9.0, 14.0)
     assert np.max(np.abs(facing_errors(fed, data, when, facing_deg))) < 3.0
@@ -172,9 +181,10 @@ def test_npose_then_forward_bend_from_a_command(session):
     data = simulate(12.0, facing_deg=FACINGS[0], second_pose="forward_bend")
     with Fed(session) as fed:
         fed.feed(data, slice(0, 50))
-        fed.command("calibrate", {"pose": "npose+forward_bend"})
+        fed.command("calibrate", {"pose": "npose+forward_bend"}, request_id="viewer-7")
         fed.feed(data, slice(50, None))
     assert fed.methods() == ["npose+forward_bend"]
+    assert fed.records[-1].request_id == "viewer-7" and fed.refusals == []
     trunk = [INDEX[name] for name in ("pelvis", "torso", "head")]
     error = np.degrees(quaternion.angle_between(fed.last_calibration().q_S_B[trunk], data["q_S_B"][trunk]))
     assert np.max(error) < 3.0, error
@@ -184,10 +194,14 @@ def test_a_two_pose_calibration_taken_while_walking_is_refused(session, caplog):
     data = simulate(10.0)
     with caplog.at_level(logging.WARNING, logger="margsuit.pose"), Fed(session) as fed:
         fed.feed(data, slice(0, 600))  # the walk has started at 4 s
-        fed.command("calibrate", {"pose": "npose+tpose"})
+        fed.command("calibrate", {"pose": "npose+tpose"}, request_id="viewer-1")
         fed.feed(data, slice(600, None))
     assert fed.methods() == []
     assert any("refused: the wearer was moving during the npose" in record.message for record in caplog.records)
+    # The refusal is on the bus with its reason, for the person at the suit, and answers the command.
+    [refusal] = fed.refusals
+    assert refusal.request_id == "viewer-1" and refusal.method == "npose+tpose"
+    assert refusal.reason.startswith("the wearer was moving during the npose: ") and " deg" in refusal.reason
 
 
 def test_a_second_pose_never_held_is_refused_after_the_timeout(session, caplog):
@@ -196,14 +210,52 @@ def test_a_second_pose_never_held_is_refused_after_the_timeout(session, caplog):
         fed.feed(data)
     assert fed.methods() == []
     assert any("no still tpose within 15 s after the npose" in record.message for record in caplog.records)
+    [refusal] = fed.refusals
+    assert refusal.request_id == "" and "no still tpose within 15 s after the npose" in refusal.reason
 
 
 def test_an_unknown_calibration_is_refused_with_the_choices(session, caplog):
     data = simulate(1.0)
     with caplog.at_level(logging.WARNING, logger="margsuit.pose"), Fed(session) as fed:
-        fed.command("calibrate", {"pose": "apose"})
+        fed.command("calibrate", {"pose": "apose"}, request_id="viewer-2")
         fed.feed(data)
     assert any("unknown calibration 'apose'" in record.message and "npose+tpose" in record.message for record in caplog.records)
+    assert [(r.request_id, r.method) for r in fed.refusals] == [("viewer-2", "apose")]
+    assert "npose+tpose" in fed.refusals[0].reason
+
+
+def test_a_heading_reset_answers_its_request_and_refusals_say_why(session):
+    data = simulate(1.0)
+    with Fed(session) as fed:
+        fed.command("heading_reset", {}, request_id="viewer-3")  # nothing has arrived from the suit yet
+        wait_for(lambda: fed.refusals, "the refusal")
+        fed.feed(data, slice(0, 20))
+        fed.command("heading_reset", {}, request_id="viewer-4")
+        wait_for(lambda: fed.records, "the heading reset's record")
+    assert [(r.request_id, r.method) for r in fed.records] == [("viewer-4", "heading_reset")]
+    assert [(r.request_id, r.method) for r in fed.refusals] == [("viewer-3", "heading_reset")]
+    assert "no orientations from suit0 have arrived yet" in fed.refusals[0].reason
+
+
+def test_a_heading_reset_without_pelvis_or_torso_sensors_is_refused(session):
+    data = simulate(1.0)
+    limbs = tuple(name for name in SEGMENTS if name not in ("pelvis", "torso"))
+    with Fed(session) as fed:
+        fed.feed(data, slice(0, 20), segments=limbs)
+        fed.command("heading_reset", {}, request_id="viewer-5")
+        wait_for(lambda: fed.refusals, "the refusal")
+    assert fed.records == []
+    assert fed.refusals[0].request_id == "viewer-5"
+    assert "needs the pelvis or torso sensor" in fed.refusals[0].reason
+
+
+def wait_for(condition, what: str, timeout_s: float = 10.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.mark.slow

@@ -14,6 +14,10 @@ the start of a session (``run --calibrate``) or on a ``calibrate`` command from 
 - Two poses (``npose+tpose``, ``npose+forward_bend``): the first window is the N-pose (still,
   else refused); then the service watches for the next still window in the second pose and
   calibrates from both (calibrate_two_pose); none within SECOND_POSE_TIMEOUT_S is refused.
+
+Every answer carries the command's ``request_id``: a CalibrationRecord on
+``margsuit/<suit>/calibration`` when applied, a CalibrationRefusal with its reason on
+``margsuit/<suit>/calibration_refusal`` when not (the person at the suit sees it in the viewer).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from margsuit.server.pipeline import scheduling
 from margsuit.server.transport import bus, messages
 from margsuit.server.transport.messages import (
     CalibrationRecord,
+    CalibrationRefusal,
     Command,
     Orientation,
     Pose,
@@ -81,6 +86,7 @@ class _Capture:
     first: np.ndarray | None = None  # (T, 15, 4) the N-pose, once taken
     next_check_t_ns: int = 0
     last_refusal: str = ""
+    request_id: str = ""  # of the calibrate command; empty for a start-up calibration
 
 
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
@@ -93,6 +99,7 @@ class _Suit:
     name: str
     publisher: zenoh.Publisher
     calibration_publisher: zenoh.Publisher
+    refusal_publisher: zenoh.Publisher
     calibration: Calibration
     q_E_S: list = field(default_factory=lambda: [_IDENTITY] * len(SEGMENTS))  # latest q_E_S per segment
     present: tuple = (False,) * len(SEGMENTS)  # segments that ever reported
@@ -118,6 +125,11 @@ class _Frame:
     present: tuple
     calibration: Calibration
     foot_contact: FootContact | None
+
+
+def _reason(error: CalibrationError | str) -> str:
+    """A calibration error's text without its "calibration refused: " lead (the answer says refused)."""
+    return str(error).removeprefix("calibration refused: ")
 
 
 class PoseService:
@@ -177,6 +189,7 @@ class PoseService:
             for suit in self.suits.values():
                 suit.publisher.undeclare()
                 suit.calibration_publisher.undeclare()
+                suit.refusal_publisher.undeclare()
 
     # ---- inputs (Zenoh callback threads) ----
 
@@ -187,6 +200,7 @@ class PoseService:
                 name,
                 bus.publisher(self.session, bus.pose_key(name)),
                 bus.publisher(self.session, bus.calibration_key(name)),
+                bus.publisher(self.session, bus.calibration_refusal_key(name)),
                 self.initial_calibration,
                 startup_calibration=self.calibrate_at_start,
                 foot_contact=self._new_foot_contact(),
@@ -258,6 +272,7 @@ class PoseService:
         except Exception:
             log.warning("ignored a malformed command on %s", sample.key_expr)
             return
+        request_id = command.request_id
         with self.lock:
             suit = self._suit(suit_name)
             if command.action == "calibrate":
@@ -265,13 +280,25 @@ class PoseService:
                 try:
                     parse_flow(flow)
                 except CalibrationError as error:
-                    log.warning("%s: %s", suit_name, error)
+                    self._refuse(suit, flow, str(error), request_id)
                     return
-                suit.capture = _Capture(flow)
+                previous = suit.capture
+                if previous is not None:
+                    self._refuse(suit, "npose+hinges" if previous.stage == "refine" else previous.flow,
+                                 "a new calibrate command came before this one finished", previous.request_id)
+                suit.capture = _Capture(flow, request_id=request_id)
                 log.info("%s: calibrating (%s), hold still for %.1f s", suit_name, flow, CALIBRATION_WINDOW_S)
             elif command.action == "heading_reset":
-                suit.calibration = suit.calibration.with_heading_reset(np.array(suit.q_E_S))
-                self._publish_calibration(suit, "heading_reset", suit.last_pose_t_ns)
+                if not any(suit.present):
+                    self._refuse(suit, "heading_reset", f"no orientations from {suit_name} have arrived yet: is the suit streaming?",
+                                 request_id)
+                    return
+                try:
+                    suit.calibration = suit.calibration.with_heading_reset(np.array(suit.q_E_S), present=np.array(suit.present))
+                except CalibrationError as error:
+                    self._refuse(suit, "heading_reset", str(error), request_id)
+                    return
+                self._publish_calibration(suit, "heading_reset", suit.last_pose_t_ns, request_id)
                 log.info("%s: heading reset", suit_name)
 
     # ---- assembly (under self.lock) ----
@@ -361,14 +388,15 @@ class PoseService:
             try:
                 refined = calibrate_hinges(capture.first, np.stack(capture.samples), every_joint=False)
             except CalibrationError as error:
-                log.warning("%s: kept the N-pose calibration, which takes the wearer as facing +x: the %.0f s "
-                            "after it did not show the facing (%s); take a few steps after the N-pose",
-                            suit.name, REFINE_S, error)
+                self._refuse(suit, "npose+hinges",
+                             f"kept the N-pose calibration, which takes the wearer as facing +x: the {REFINE_S:.0f} s "
+                             f"after it did not show the facing ({_reason(error)}); take a few steps after the N-pose",
+                             capture.request_id)
                 return
             suit.calibration = refined
             log.info("%s: calibrated (npose+hinges): the knees and elbows of the %.0f s after the N-pose gave the "
                      "wearer's facing", suit.name, REFINE_S)
-            self._publish_calibration(suit, "npose+hinges", t_ns)
+            self._publish_calibration(suit, "npose+hinges", t_ns, capture.request_id)
 
     def _first_pose(self, suit: _Suit, capture: _Capture, t_ns: int) -> None:
         first, second = parse_flow(capture.flow)
@@ -377,12 +405,12 @@ class PoseService:
             calibration = calibrate(samples, pose=first)
         except CalibrationError as error:
             suit.capture = None
-            log.warning("%s: calibration (%s) refused: %s", suit.name, capture.flow, error)
+            self._refuse(suit, capture.flow, _reason(error), capture.request_id)
             return
         if second is None:
             suit.calibration = calibration
             log.info("%s: calibrated (%s) from %d poses", suit.name, first, len(samples))
-            self._publish_calibration(suit, first, t_ns)
+            self._publish_calibration(suit, first, t_ns, capture.request_id)
             if first != "npose":
                 suit.capture = None
                 return
@@ -401,9 +429,10 @@ class PoseService:
             capture.samples.pop(0)
         if elapsed_s >= SECOND_POSE_TIMEOUT_S:
             suit.capture = None
-            log.warning("%s: calibration (%s) refused: no still %s within %.0f s after the npose (last: %s); "
-                        "hold the %s still for %.1f s", suit.name, capture.flow, second, SECOND_POSE_TIMEOUT_S,
-                        capture.last_refusal or "no window", second, CALIBRATION_WINDOW_S)
+            self._refuse(suit, capture.flow,
+                         f"no still {second} within {SECOND_POSE_TIMEOUT_S:.0f} s after the npose "
+                         f"(last: {_reason(capture.last_refusal) if capture.last_refusal else 'no window'}); "
+                         f"hold the {second} still for {CALIBRATION_WINDOW_S:.1f} s", capture.request_id)
             return
         if elapsed_s * 1e9 < window_ns or t_ns < capture.next_check_t_ns:
             return
@@ -416,7 +445,7 @@ class PoseService:
         suit.capture = None
         suit.calibration = calibration
         log.info("%s: calibrated (%s)", suit.name, capture.flow)
-        self._publish_calibration(suit, capture.flow, t_ns)
+        self._publish_calibration(suit, capture.flow, t_ns, capture.request_id)
 
     def _save(self, suit: _Suit) -> None:
         """Store a new calibration in the calibration file, one per suit beyond the first."""
@@ -432,12 +461,21 @@ class PoseService:
         except CalibrationError as error:
             log.error("%s: %s", suit.name, error)
 
-    def _publish_calibration(self, suit: _Suit, method: str, t_ns: int) -> None:
+    def _publish_calibration(self, suit: _Suit, method: str, t_ns: int, request_id: str = "") -> None:
         if method not in IN_PLACE_CALIBRATIONS:
             suit.foot_contact = self._new_foot_contact()  # the avatar starts again at the origin
-        record = CalibrationRecord(t_ns=t_ns, seq=suit.seq, method=method, calibration=suit.calibration.to_dict())
+        record = CalibrationRecord(t_ns=t_ns, seq=suit.seq, method=method, calibration=suit.calibration.to_dict(),
+                                   request_id=request_id)
         suit.calibration_publisher.put(messages.encode(record))
         self._save(suit)
+
+    def _refuse(self, suit: _Suit, method: str, reason: str, request_id: str) -> None:
+        """Say on the bus (and in the log) that a calibration or heading reset was not applied, and why."""
+        log.warning("%s: %s refused: %s", suit.name, "heading reset" if method == "heading_reset" else f"calibration ({method})",
+                    reason)
+        refusal = CalibrationRefusal(t_ns=max(suit.last_pose_t_ns, 0), seq=suit.seq, method=method, reason=reason,
+                                     request_id=request_id)
+        suit.refusal_publisher.put(messages.encode(refusal))
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(FLUSH_S / 4):

@@ -53,6 +53,10 @@ def calibration_key(suit: str) -> str:
     return f"margsuit/{suit}/calibration"
 
 
+def calibration_refusal_key(suit: str) -> str:
+    return f"margsuit/{suit}/calibration_refusal"
+
+
 def control_key(name: str) -> str:
     """Session-wide keys: ``command`` (record/replay requests), ``record`` and ``replay`` state."""
     return f"margsuit/@control/{name}"

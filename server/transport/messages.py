@@ -107,6 +107,7 @@ class Command(msgspec.Struct, frozen=True):
     seq: int
     action: str  # "calibrate", "heading_reset", "record_start", "record_stop", ...
     args: dict[str, Any] = {}
+    request_id: str = ""  # chosen by the sender; the answers to this command carry it back
 
 
 class RecordState(msgspec.Struct, frozen=True):
@@ -138,8 +139,23 @@ class CalibrationRecord(msgspec.Struct, frozen=True):
 
     t_ns: int  # sensor time when it was taken, ns
     seq: int
-    method: str  # "npose", "tpose", "heading_reset", "file", "identity"
+    method: str  # "npose", "tpose", "npose+tpose", "npose+hinges", "heading_reset", "file", "identity"
     calibration: dict[str, Any]  # skeleton.calibration.Calibration.to_dict()
+    request_id: str = ""  # the Command it answers; empty for one taken without a command (run --calibrate)
+
+
+class CalibrationRefusal(msgspec.Struct, frozen=True):
+    """``margsuit/<suit>/calibration_refusal``: a calibration or heading reset not applied, and why.
+
+    A stream of its own, not a CalibrationRecord: re-estimation and the foot contact act on every
+    calibration record, and a refusal changes nothing.
+    """
+
+    t_ns: int  # sensor time of the suit's newest tick when refused, ns (0 before any)
+    seq: int
+    method: str  # what was asked: "npose", "npose+tpose", "heading_reset", ...; "npose+hinges": the facing from the steps after an N-pose
+    reason: str  # for the person at the suit: what was wrong and what to do
+    request_id: str = ""  # the Command it answers; empty for one taken without a command
 
 
 # Stream name (the key part after the suit) -> message type.
@@ -151,6 +167,7 @@ STREAMS: dict[str, type[msgspec.Struct]] = {
     "status": Status,
     "command": Command,
     "calibration": CalibrationRecord,
+    "calibration_refusal": CalibrationRefusal,
 }
 
 # Session-wide keys under margsuit/@control/ -> message type.
