@@ -79,7 +79,7 @@ def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(brows
             field = page.get_by_role("textbox").last
             field.fill(str(tmp_path / "take.mcap"))
             field.press("Enter")
-            wait_until(lambda: viewer._record_path.value == str(tmp_path / "take.mcap"), 5.0, "the file name on the server")
+            wait_until(lambda: viewer.controls.record_path.value == str(tmp_path / "take.mcap"), 5.0, "the file name on the server")
             page.get_by_role("button", name="Start recording", exact=True).dblclick(no_wait_after=True)
             page.get_by_text(f"REC {tmp_path / 'take.mcap'}").wait_for(timeout=10_000)
             time.sleep(1.0)  # a second record_start would have gone out by now
@@ -91,7 +91,7 @@ def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(brows
             # No file name: the error stays past several panel refreshes (2 Hz), until the next click.
             field.fill("   ")
             field.press("Enter")
-            wait_until(lambda: viewer._record_path.value == "   ", 5.0, "the blank name on the server")
+            wait_until(lambda: viewer.controls.record_path.value == "   ", 5.0, "the blank name on the server")
             click(page, "Start recording")
             page.get_by_text("enter a file name first").wait_for(timeout=5_000)
             time.sleep(1.5)

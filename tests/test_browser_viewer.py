@@ -149,7 +149,7 @@ def test_clicking_calibrate_reaches_the_bus_after_the_countdown(page, live):
     )
     assert time.monotonic() - clicked >= viewer.countdown_s
     assert key == bus.command_key("suit0") and command.args == {"pose": "npose"}
-    page.get_by_text("calibrate (N-pose) sent").wait_for(timeout=5_000)
+    page.get_by_text("Calibrate (N-pose) at").wait_for(timeout=5_000)
     # T-pose for every suit at once.
     choose(page, "Pose", "T-pose")
     page.get_by_label("All suits").check()
@@ -217,7 +217,7 @@ def test_the_camera_follows_a_walking_avatar_unless_told_not_to(browser):
 
             def walk_to(x_m: float, steps: int = 20) -> None:
                 nonlocal seq
-                start = viewer._suits["walker"].pose.positions[0][0]
+                start = viewer.state.suits["walker"].pose.positions[0][0]
                 for x in np.linspace(start, x_m, steps):
                     publisher.put(messages.encode(walked_pose(float(x), seq)))
                     seq += 1
@@ -236,10 +236,10 @@ def test_the_camera_follows_a_walking_avatar_unless_told_not_to(browser):
                 # Followed: the avatar stays where it was on screen; the floor went along in whole
                 # sections (1 m), so its lines stayed put on the ground and slid by on screen.
                 assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/walker/pelvis")) - start) < 15.0
-                assert np.allclose(viewer._floor.position, (2.0, 0.0, 0.0)), viewer._floor.position
+                assert np.allclose(viewer.scene.floor.position, (2.0, 0.0, 0.0)), viewer.scene.floor.position
                 assert np.linalg.norm(np.array(page.evaluate(PROJECT, "/floor")) - floor) < 15.0
                 page.get_by_label("Follow avatars").uncheck()
-                wait_until(lambda: not viewer._follow_box.value, 5.0, "follow off on the server")
+                wait_until(lambda: not viewer.controls.follow_box.value, 5.0, "follow off on the server")
                 held = np.array(page.evaluate(PROJECT, "/walker/pelvis"))
                 walk_to(0.0)
                 # Not followed: the avatar walks across the screen.

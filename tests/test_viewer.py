@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 from collections import Counter
@@ -98,7 +99,10 @@ def test_health_table_marks_silent_and_saturated_sensors():
 
 def test_record_and_replay_lines_name_the_file():
     recording = messages.RecordState(t_ns=0, seq=1, recording=True, path="/tmp/a.mcap", messages=42)
-    assert "/tmp/a.mcap" in panel.record_markdown(recording) and "42" in panel.record_markdown(recording)
+    assert panel.record_markdown(recording) == "**REC** `a.mcap` in folder `/tmp`: 42 messages"
+    # A relative path is said with the absolute folder it is written in.
+    relative = messages.RecordState(t_ns=0, seq=1, recording=False, path="takes/b.mcap", messages=7)
+    assert f"`b.mcap` in folder `{os.path.join(os.getcwd(), 'takes')}`" in panel.record_markdown(relative)
     failed = messages.RecordState(t_ns=0, seq=2, recording=False, path="/nope/x.mcap", error="cannot write")
     assert "cannot write" in panel.record_markdown(failed)
     replay = messages.ReplayState(0, 1, "x.mcap", position_s=3.25, duration_s=10.0, playing=False, speed=0.0, loop=True)
@@ -193,11 +197,13 @@ def test_plots_follow_the_chosen_sensor_and_show_the_error_against_truth():
                     bus.imu_key("suit0", "head"),
                     messages.encode(messages.ImuSample(t_ns, seq, (9.0, 9.0, 9.0), (9.0, 9.0, 9.0))),
                 )
-            plots = viewer._plots
+            plots = viewer.plots.handles
             wait_until(lambda: len(plots["error"].data[0]) == 20 and len(plots["gyr"].data[0]) == 20, 3.0, "20 plotted samples")
             time_s, gyro_x = plots["gyr"].data[0], plots["gyr"].data[1]
             np.testing.assert_allclose(time_s, np.arange(20) * 0.01, atol=1e-9)
             np.testing.assert_allclose(gyro_x, 0.1 * np.arange(20), atol=1e-9)
             np.testing.assert_allclose(plots["error"].data[1], error_deg, atol=1e-6)
-            np.testing.assert_allclose(plots["cov"].data[1], 0.5 / (np.arange(20) + 1))
+            # The trace (0.025 .. 0.5) is drawn in thousandths, said in the title: uPlot's ticks keep 3 decimals.
+            np.testing.assert_allclose(plots["cov"].data[1] * 1e-3, 0.5 / (np.arange(20) + 1))
+            assert plots["cov"].title == "Covariance trace (×10⁻³)"
             assert plots["error"].visible
