@@ -54,18 +54,39 @@ def test_heading_reset_and_calibrate_show_what_the_pose_service_answered(browser
     page = open_page(browser, viewer)
     try:
         click(page, "Heading reset")
-        wait_until(lambda: commands.find(lambda key, c: c.action == "heading_reset"), 10.0, "the heading reset command")
-        page.get_by_text("heading reset sent").wait_for(timeout=5_000)
+        _, command = wait_until(lambda: commands.find(lambda key, c: c.action == "heading_reset"), 10.0, "the heading reset command")
+        assert command.request_id
+        page.get_by_text("Heading reset at").wait_for(timeout=5_000)
         page.get_by_text("suit0: waiting for the pose service").wait_for(timeout=5_000)
-        # The pose service answers with a calibration record: the panel says it is done.
-        record = messages.CalibrationRecord(t_ns=1, seq=1, method="heading_reset", calibration={})
-        test_session.put(bus.calibration_key("suit0"), messages.encode(record))
-        page.get_by_text("suit0: done (heading_reset)").wait_for(timeout=5_000)
-        # A calibrate nobody answers (refused, or no pose service) is not left at "sent".
+        # A calibration record that answers no request of this page (a start-up calibration) is
+        # shown as the one in force, not as the answer.
+        unasked = messages.CalibrationRecord(t_ns=1, seq=1, method="npose", calibration={})
+        test_session.put(bus.calibration_key("suit0"), messages.encode(unasked))
+        page.get_by_text("suit0: N-pose, since").wait_for(timeout=5_000)
+        assert page.get_by_text("suit0: waiting for the pose service").is_visible()
+        answer = messages.CalibrationRecord(t_ns=2, seq=2, method="heading_reset", calibration={}, request_id=command.request_id)
+        test_session.put(bus.calibration_key("suit0"), messages.encode(answer))
+        page.get_by_text("suit0: done at").wait_for(timeout=5_000)
+        # The answer's line says when, and stays as it is (it does not count up its age).
+        line = page.get_by_text("suit0: done at").inner_text()
+        time.sleep(1.5)  # three panel refreshes
+        assert page.get_by_text("suit0: done at").inner_text() == line
+        assert "heading_reset" not in page.inner_text("body")
+        # A refused calibration says why.
         click(page, "Calibrate")
-        page.get_by_text("calibrate (N-pose) sent").wait_for(timeout=10_000)
-        page.get_by_text("suit0: not calibrated: no answer").wait_for(timeout=15_000)
-        assert not page.get_by_text("suit0: done").is_visible()
+        page.get_by_text("Calibrate (N-pose) at").wait_for(timeout=10_000)
+        _, command = wait_until(lambda: commands.find(lambda key, c: c.action == "calibrate"), 10.0, "the calibrate command")
+        reason = "the wearer was moving during the npose: pelvis (7 deg), upper_arm_l (25 deg); hold the npose still"
+        refusal = messages.CalibrationRefusal(t_ns=3, seq=3, method="npose", reason=reason, request_id=command.request_id)
+        test_session.put(bus.calibration_refusal_key("suit0"), messages.encode(refusal))
+        page.get_by_text(f"suit0: refused at").wait_for(timeout=5_000)
+        assert reason in page.get_by_text("suit0: refused at").inner_text()
+        # A calibrate nobody answers (no pose service) is not left waiting.
+        commands.items.clear()
+        click(page, "Calibrate")
+        wait_until(lambda: commands.find(lambda key, c: c.action == "calibrate"), 10.0, "the second calibrate command")
+        page.get_by_text("suit0: no answer within").wait_for(timeout=15_000)
+        assert not page.get_by_text("suit0: done").is_visible() and not page.get_by_text("refused").is_visible()
     finally:
         page.close()
 
@@ -81,7 +102,7 @@ def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(brows
             field.press("Enter")
             wait_until(lambda: viewer.controls.record_path.value == str(tmp_path / "take.mcap"), 5.0, "the file name on the server")
             page.get_by_role("button", name="Start recording", exact=True).dblclick(no_wait_after=True)
-            page.get_by_text(f"REC {tmp_path / 'take.mcap'}").wait_for(timeout=10_000)
+            page.get_by_text(f"REC take.mcap in folder {tmp_path}").wait_for(timeout=10_000)
             time.sleep(1.0)  # a second record_start would have gone out by now
             starts = [c for _, c in commands.items if c.action == "record_start"]
             assert len(starts) == 1, starts

@@ -124,11 +124,10 @@ def _outcome(request: Request, answers: list[Answer], now_s: float, steps_s: flo
             return f"N-pose taken; **the facing was not found** at {clock(follow_up.wall_s)}: {follow_up.message.reason}"
         return f"**done** (N-pose, and the facing from the steps) at {clock(follow_up.wall_s)}"
     walked_s = now_s - first.received_s
-    if walked_s < steps_s:
-        return (f"N-pose taken. **Now take a few steps** (walk forward and back): the next {steps_s - walked_s:.0f} s "
-                "show which way the wearer faces")
     if walked_s < steps_s + slack_s:
-        return "N-pose taken; finding the facing from the steps…"
+        left = f"{steps_s - walked_s:.0f} s left" if walked_s < steps_s else "looking at them…"
+        return (f"N-pose taken. **Now take a few steps** (walk forward and back): the {steps_s:.0f} s after the N-pose "
+                f"show which way the wearer faces ({left})")
     return (f"N-pose taken at {clock(first.wall_s)}; no answer about the facing from the steps "
             "(the avatar takes the wearer as facing +x)")
 
