@@ -93,11 +93,13 @@ def test_every_heading_reset_the_pose_service_applied_reads_done(browser):
         try:
             for attempt in range(4):
                 click(page, "Heading reset")
-                wait_until(lambda: viewer.controls.request is not None and viewer.controls.request.id.endswith(f"-{attempt + 1}"),
+                wanted = f"-{attempt + 1}"
+                wait_until(lambda wanted=wanted: viewer.controls.request is not None and viewer.controls.request.id.endswith(wanted),
                            15.0, "the request")
                 page.get_by_text("suit0: done at").wait_for(timeout=30_000)
                 request = viewer.controls.request
-                wait_until(lambda: time.monotonic() > request.deadline_s + 0.6, ANSWER_SLACK_S + 2.0, "the answer's deadline")
+                deadline_s = request.deadline_s
+                wait_until(lambda deadline_s=deadline_s: time.monotonic() > deadline_s + 0.6, ANSWER_SLACK_S + 2.0, "the answer's deadline")
                 assert page.get_by_text("suit0: done at").is_visible(), page.inner_text("body")
                 assert not page.get_by_text("no answer").is_visible()
         finally:
@@ -138,7 +140,7 @@ def test_after_an_npose_the_page_asks_for_steps_and_says_when_they_did_not_show_
 
 
 def test_a_replay_offers_no_calibration_and_shows_its_workers_as_recorded(browser):
-    with served("replay:take.mcap", pose_service=False) as (viewer, viewer_session, test_session):
+    with served("replay:take.mcap", pose_service=False) as (viewer, _, test_session):
         commands = Inbox(test_session, ["margsuit/*/command"], messages.Command)
         worker = messages.WorkerHealth("host-w0-4242", 4242, "studio-pc", ["suit0/pelvis", "suit0/torso"], 1234)
         status = messages.Status(time.time_ns(), 1, "worker:host-w0-4242", workers=[worker])

@@ -79,7 +79,7 @@ def test_heading_reset_and_calibrate_show_what_the_pose_service_answered(browser
         reason = "the wearer was moving during the npose: pelvis (7 deg), upper_arm_l (25 deg); hold the npose still"
         refusal = messages.CalibrationRefusal(t_ns=3, seq=3, method="npose", reason=reason, request_id=command.request_id)
         test_session.put(bus.calibration_refusal_key("suit0"), messages.encode(refusal))
-        page.get_by_text(f"suit0: refused at").wait_for(timeout=5_000)
+        page.get_by_text("suit0: refused at").wait_for(timeout=5_000)
         assert reason in page.get_by_text("suit0: refused at").inner_text()
         # A calibrate nobody answers (no pose service) is not left waiting.
         commands.items.clear()
