@@ -19,6 +19,8 @@ from collections.abc import Iterator, Sequence
 
 import zenoh
 
+from margsuit.server.transport.security import PLAIN, BusSecurity, check_exposure, zenoh_settings
+
 from margsuit.errors import UserError
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
@@ -69,23 +71,28 @@ def check_endpoint(endpoint: str) -> str:
     """Validate a Zenoh endpoint such as ``tcp/127.0.0.1:7447``; UserError names a bad one."""
     if not _ENDPOINT.match(endpoint):
         raise UserError(f"bad Zenoh endpoint {endpoint!r}: expected e.g. tcp/127.0.0.1:7447")
-    if endpoint.startswith(("tcp/", "udp/")):
+    if endpoint.startswith(("tcp/", "udp/", "tls/")):
         host, _, port = endpoint.split("/", 1)[1].rpartition(":")
         if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
             raise UserError(f"bad Zenoh endpoint {endpoint!r}: expected PROTO/HOST:PORT")
     return endpoint
 
 
-def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """A loopback endpoint on a port that is free right now."""
+def loopback_any_port(security: BusSecurity = PLAIN) -> str:
+    """Loopback, any port: ``tcp``, or ``tls`` for a session with credentials."""
+    return "tls/127.0.0.1:0" if security.credentials is not None else LOOPBACK_ANY_PORT
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1", protocol: str = "tcp") -> str:
+    """A loopback endpoint on a port that is free right now (``tls``: for a session with credentials)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
+        return f"{protocol}/{host}:{s.getsockname()[1]}"
 
 
 def port_in_use(endpoint: str) -> bool:
-    """True when a tcp endpoint's port cannot be bound on this machine."""
-    if not endpoint.startswith("tcp/"):
+    """True when a tcp (or tls) endpoint's port cannot be bound on this machine."""
+    if not endpoint.startswith(("tcp/", "tls/")):
         return False
     host, _, port = endpoint[4:].rpartition(":")
     host = host.strip("[]")
@@ -102,9 +109,9 @@ def port_in_use(endpoint: str) -> bool:
 
 
 def _host_port(endpoint: str) -> tuple[str, int] | None:
-    """Host and port of a tcp/udp endpoint (``?metadata#config`` suffixes dropped), else None."""
+    """Host and port of a tcp/udp/tls endpoint (``?metadata#config`` suffixes dropped), else None."""
     protocol, _, address = endpoint.partition("/")
-    if protocol not in ("tcp", "udp"):
+    if protocol not in ("tcp", "udp", "tls"):
         return None
     host, _, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
     return host.strip("[]"), int(port)
@@ -116,19 +123,21 @@ def listen_towards(connect: Sequence[str]) -> str:
     Peers gossip their listening locators and connect to each other directly: a worker that
     listened on loopback could not be reached by a worker on a third machine, and the two would
     not see each other's liveliness tokens (each would compute its own assignment). No route yet:
-    every interface (``tcp/0.0.0.0:0``); no tcp endpoint: loopback.
+    every interface (``tcp/0.0.0.0:0``); no tcp endpoint: loopback. The protocol is the connect
+    endpoint's (``tls`` with credentials).
     """
-    target = next((hp for e in connect if e.startswith("tcp/") and (hp := _host_port(e))), None)
-    if target is None:
+    first = next((e for e in connect if e.startswith(("tcp/", "tls/")) and _host_port(e)), None)
+    if first is None:
         return LOOPBACK_ANY_PORT
+    protocol, target = first.partition("/")[0], _host_port(first)
     try:
         family, _, _, _, sockaddr = socket.getaddrinfo(*target, type=socket.SOCK_DGRAM)[0]
         with socket.socket(family, socket.SOCK_DGRAM) as s:
             s.connect(sockaddr)  # no packet is sent: this only picks the route
             address = s.getsockname()[0]
     except OSError:
-        return "tcp/0.0.0.0:0"
-    return f"tcp/[{address}]:0" if ":" in address else f"tcp/{address}:0"
+        return f"{protocol}/0.0.0.0:0"
+    return f"{protocol}/[{address}]:0" if ":" in address else f"{protocol}/{address}:0"
 
 
 def _locators(endpoint: str) -> set[str]:
@@ -149,11 +158,14 @@ def _locators(endpoint: str) -> set[str]:
 def _why_unreachable(endpoint: str) -> str:
     """What a plain TCP connection to the endpoint says, for the waiting message."""
     host_port = _host_port(endpoint)
-    if host_port is None or not endpoint.startswith("tcp/"):
+    if host_port is None or not endpoint.startswith(("tcp/", "tls/")):
         return "no answer"
     try:
         with socket.create_connection(host_port, timeout=3.0):
-            return "something answers there, but no Zenoh session has opened"
+            if endpoint.startswith("tls/"):
+                return ("something answers there, but no Zenoh session has opened: are these credentials of the same "
+                        "studio as the other side's, and does it listen on tls/?")
+            return "something answers there, but no Zenoh session has opened (does it want credentials, tls/?)"
     except OSError as error:
         return (error.strerror or str(error) or type(error).__name__).lower()
 
@@ -208,8 +220,10 @@ def watch_connections(
         thread.join(timeout=5.0)
 
 
-def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (LOOPBACK_ANY_PORT,)) -> zenoh.Config:
-    """Peer mode, multicast scouting off, the given connect/listen endpoints."""
+def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (LOOPBACK_ANY_PORT,),
+                security: BusSecurity = PLAIN) -> zenoh.Config:
+    """Peer mode, multicast scouting off, the given connect/listen endpoints, and with credentials
+    TLS only, mutual authentication and (a server) access control (server/transport/security.py)."""
     for endpoint in (*connect, *listen):
         check_endpoint(endpoint)
     config = zenoh.Config()
@@ -219,20 +233,30 @@ def make_config(connect: Sequence[str] = (), listen: Sequence[str] = (LOOPBACK_A
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     # Keep retrying a connect endpoint that is not up yet instead of failing at open.
     config.insert_json5("connect/exit_on_failure", "false")
+    for key, value in zenoh_settings(security).items():
+        config.insert_json5(key, json.dumps(value))
     return config
 
 
 @contextlib.contextmanager
 def open_session(
-    connect: Sequence[str] = (), listen: Sequence[str] = (LOOPBACK_ANY_PORT,)
+    connect: Sequence[str] = (), listen: Sequence[str] | None = None, security: BusSecurity = PLAIN
 ) -> Iterator[zenoh.Session]:
-    """Open a Zenoh session and always close it."""
+    """Open a Zenoh session and always close it; ``listen`` defaults to loopback, any port.
+
+    Without credentials only loopback endpoints are accepted, unless ``security.insecure``; with
+    them, only ``tls/`` endpoints (UserError otherwise, see security.check_exposure)."""
+    if listen is None:
+        listen = [loopback_any_port(security)]
+    for endpoint in (*listen, *connect):
+        check_endpoint(endpoint)
+    check_exposure(listen, connect, security)
     for endpoint in listen:
         check_endpoint(endpoint)
         if port_in_use(endpoint):
             raise UserError(f"Zenoh endpoint {endpoint} is already in use (another margsuit running?)")
     try:
-        session = zenoh.open(make_config(connect, listen))
+        session = zenoh.open(make_config(connect, listen, security))
     except zenoh.ZError as error:
         raise UserError(f"cannot open a Zenoh session (listen {list(listen)}, connect {list(connect)}): {error}") from None
     try:
