@@ -313,10 +313,10 @@ def test_record_start_from_the_viewer_twice_with_the_same_name_keeps_both_files(
     sample = simulated_messages(1)[1][1]
     with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
         watcher = StateWatcher(client)
-        with RecorderService(server, None, {}) as recorder:
+        with RecorderService(server, None, {}, record_dir=str(tmp_path)) as recorder:
             imu = bus.publisher(client, bus.imu_key("suit0", "head"))
             for take, expected in ((0, path), (1, second)):
-                command(client, "record_start", path=path)
+                command(client, "record_start", path="session.mcap")
                 watcher.wait_for(lambda s, expected=expected: s.recording and s.path == expected)
                 wait_matched(imu)
                 before = recorder.messages_written
@@ -398,11 +398,11 @@ def test_a_record_start_with_an_impossible_path_leaves_the_recorder_working(tmp_
     endpoint = bus.free_tcp_endpoint()
     with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
         watcher = StateWatcher(client)
-        with RecorderService(server, None, {}) as recorder:
-            command(client, "record_start", path=str(tmp_path / "a\x00b.mcap"))
+        with RecorderService(server, None, {}, record_dir=str(tmp_path)) as recorder:
+            command(client, "record_start", path="a\x00b.mcap")
             state = watcher.wait_for(lambda s: "null" in s.error)
             assert not state.recording
-            command(client, "record_start", path=good)
+            command(client, "record_start", path="after.mcap")
             watcher.wait_for(lambda s: s.recording and s.path == good)
             assert recorder._thread.is_alive()
     with open_recording(good) as recording:

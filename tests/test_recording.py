@@ -313,28 +313,23 @@ def command(session, action: str, **args) -> None:
 
 def test_commands_start_and_stop_recording_and_errors_leave_the_session_running(tmp_path):
     good = str(tmp_path / "good.mcap")
-    unwritable = str(tmp_path / "no_such_folder" / "x.mcap")
     endpoint = bus.free_tcp_endpoint()
     with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
         watcher = StateWatcher(client)
-        with RecorderService(server, None, {"configuration": {"a": 1}}) as recorder:
+        with RecorderService(server, None, {"configuration": {"a": 1}}, record_dir=str(tmp_path)) as recorder:
             watcher.wait_for(lambda s: not s.recording)
             imu = bus.publisher(client, bus.imu_key("suit0", "head"))
             sample = simulated_messages(1)[1][1]
             # An idle recorder does not even subscribe to the streams (it costs nothing per sample).
             assert not imu.matching_status.matching
 
-            # An unwritable path: a clear error, not recording, the service goes on.
-            command(client, "record_start", path=unwritable)
-            state = watcher.wait_for(lambda s: s.error != "")
-            assert not state.recording and "no_such_folder" in state.error
-
-            # A full disk: /dev/full accepts the open and refuses every write.
-            command(client, "record_start", path="/dev/full")
+            # A full disk (the --record path): /dev/full accepts the open and refuses every write.
+            # A clear error, not recording, the service goes on.
+            recorder.start("/dev/full")
             state = watcher.wait_for(lambda s: "/dev/full" in s.error)
             assert not state.recording
 
-            command(client, "record_start", path=good)
+            command(client, "record_start", path="good.mcap")
             state = watcher.wait_for(lambda s: s.recording and s.path == good)
             assert state.error == ""
             wait_matched(imu)

@@ -14,7 +14,8 @@ from margsuit.server.recording.replay import (
     run_until_stopped,
     suits_of,
 )
-from margsuit.server.transport import bus
+from margsuit.server.cli.options import add_security_arguments
+from margsuit.server.transport import bus, security
 
 from margsuit.errors import UserError
 
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--connect", action="append", default=[], metavar="ENDPOINT", help="join a Zenoh router or peer"
     )
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="Zenoh listen endpoint")
+    add_security_arguments(parser, "server")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -54,9 +56,22 @@ def main(args: argparse.Namespace) -> int:
 
         if args.filter_name not in FILTER_NAMES:
             raise UserError(f"unknown filter {args.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
+    from margsuit.server.pipeline.config import check_viewer_host, viewer_notice
+
+    bus_security = security.security_from(args.credentials, args.insecure)
+    if bus_security.credentials is not None and bus_security.credentials.role != "server":
+        raise UserError(f"--credentials {args.credentials} are a worker's: `replay` needs the server's (DIR/server)")
+    listen = args.listen if args.listen is not None else [bus.loopback_any_port(bus_security)]
+    security.check_exposure(listen, args.connect, bus_security)
+    notice = ""
+    if not args.headless:
+        check_viewer_host(args.host, args.insecure)
+        notice = viewer_notice(args.host, args.port)
+    for warning in (security.insecure_warning(listen, args.connect, bus_security), notice):
+        if warning:
+            log.warning("%s", warning)
     stop = threading.Event()
-    listen = args.listen if args.listen is not None else [bus.LOOPBACK_ANY_PORT]
-    with bus.open_session(connect=args.connect, listen=listen) as session:
+    with bus.open_session(connect=args.connect, listen=listen, security=bus_security) as session:
         replayer = Replayer(
             session,
             path,

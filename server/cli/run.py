@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from margsuit.server.cli.options import add_security_arguments
 from margsuit.server.pipeline import scheduling
-from margsuit.server.pipeline.config import DEFAULT_LISTEN, RunConfig
+from margsuit.server.pipeline.config import DEFAULT_LISTEN, DEFAULT_LISTEN_TLS, RunConfig
 from margsuit.server.pipeline.supervisor import run
 
 
@@ -20,6 +21,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="estimator worker processes (default 2; 0: only workers that join with `margsuit worker --connect`)",
     )
     parser.add_argument("--record", metavar="FILE.mcap", help="record every stream to this MCAP file")
+    parser.add_argument(
+        "--record-dir",
+        metavar="DIR",
+        help="the only folder where recordings started from the viewer or the bus are written (default: the working folder)",
+    )
     parser.add_argument("--headless", action="store_true", help="no browser viewer")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument(
@@ -31,10 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--listen",
-        default=DEFAULT_LISTEN,
+        default=None,
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint that workers and other machines connect to (default {DEFAULT_LISTEN})",
+        help=f"Zenoh endpoint that workers and other machines connect to (default {DEFAULT_LISTEN}, "
+        f"with --credentials {DEFAULT_LISTEN_TLS})",
     )
+    add_security_arguments(parser, "server")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     parser.add_argument("--filter", default="marins", help="estimator filter (default marins)")
     parser.add_argument(
@@ -101,6 +109,9 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         mapping=args.mapping,
         priority=args.priority,
         root=args.root,
+        credentials=args.credentials,
+        insecure=args.insecure,
+        record_dir=args.record_dir,
     )
 
 

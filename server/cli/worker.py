@@ -6,12 +6,13 @@ import argparse
 import signal
 import threading
 
+from margsuit.server.cli.options import add_security_arguments
 from margsuit.server.pipeline import scheduling
 from margsuit.server.pipeline.worker import (
     log,
     run_worker,
 )
-from margsuit.server.transport import bus
+from margsuit.server.transport import bus, security
 
 from margsuit.errors import UserError
 
@@ -33,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--filter", default="marins", help="filter to run (default marins)")
     parser.add_argument("--id", default=None, help="worker id (default: host-pid-random)")
+    add_security_arguments(parser, "worker")
     parser.add_argument(
         "--priority",
         default="auto",
@@ -44,6 +46,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if not args.connect and not args.listen:
         raise UserError("give --connect ENDPOINT (the run to join) or --listen ENDPOINT (for `run --connect`)")
+    bus_security = security.security_from(args.credentials, args.insecure)
+    listen = args.listen or [bus.listen_towards(args.connect)]
+    security.check_exposure(listen, args.connect, bus_security)  # before the scheduling change, in one line
+    warning = security.insecure_warning(listen, args.connect, bus_security)
+    if warning:
+        log.warning("%s", warning)
     # A worker does not know its load: auto is real time (a worker's share of a light pipeline).
     policy = scheduling.apply(scheduling.resolve(args.priority))  # before the session's threads start
     log.info("worker at %s scheduling", policy)
@@ -51,7 +59,7 @@ def main(args: argparse.Namespace) -> int:
     # SIGTERM (a service manager, `kill`) leaves the pool as Ctrl-C does: segments released, exit 0.
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        run_worker(args.connect, args.listen or [bus.listen_towards(args.connect)], args.filter, stop, args.id)
+        run_worker(args.connect, listen, args.filter, stop, args.id, security=bus_security)
     except KeyboardInterrupt:
         stop.set()
     finally:

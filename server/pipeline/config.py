@@ -6,11 +6,13 @@ import os
 import socket
 from dataclasses import dataclass, field
 
-from margsuit.server.transport import bus
+from margsuit.server.transport import bus, security
+from margsuit.server.transport.security import BusSecurity
 
 from margsuit.errors import UserError
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN_TLS = "tls/127.0.0.1:7447"  # with --credentials
 
 
 @dataclass
@@ -27,7 +29,7 @@ class RunConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     connect: list[str] = field(default_factory=list)
-    listen: str = DEFAULT_LISTEN
+    listen: str | None = None  # None: DEFAULT_LISTEN, or DEFAULT_LISTEN_TLS with credentials
     seed: int = 0
     filter_name: str = "marins"
     calibrate: str | None = None  # "npose" | "tpose" | "npose+tpose" | "npose+forward_bend" | None
@@ -39,6 +41,19 @@ class RunConfig:
     loop: bool = False  # replay source only
     priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/pipeline/scheduling.py)
     root: str = "feet"  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
+    credentials: str | None = None  # bus.toml (or its folder) of the server role: TLS and access control
+    insecure: bool = False  # plain TCP beyond loopback, a viewer on a non-loopback host: the user said so
+    record_dir: str | None = None  # where record_start commands may write (None: the working folder at start)
+
+    def __post_init__(self) -> None:
+        if self.listen is None:
+            self.listen = DEFAULT_LISTEN_TLS if self.credentials else DEFAULT_LISTEN
+        if self.record_dir is None:
+            self.record_dir = os.getcwd()
+
+    def security(self) -> BusSecurity:
+        """The bus security of every session of the run (its credentials loaded: UserError names a bad file)."""
+        return security.security_from(self.credentials, self.insecure)
 
     @property
     def suit_ids(self) -> list[str]:
@@ -115,8 +130,41 @@ def validate(config: RunConfig) -> None:
     bus.check_endpoint(config.listen)
     for endpoint in config.connect:
         bus.check_endpoint(endpoint)
+    if config.credentials and security.load_credentials(config.credentials).role != "server":
+        raise UserError(f"--credentials {config.credentials} are a worker's: `run` needs the server's (DIR/server)")
+    security.check_exposure([config.listen], config.connect, config.security())
+    check_record_dir(config.record_dir)
     if not config.headless:
+        check_viewer_host(config.host, config.insecure)
         check_http_port(config.host, config.port)
+
+
+def viewer_exposed(host: str) -> bool:
+    """Whether a viewer served on ``host`` is reachable from other machines."""
+    return not security.is_loopback(f"tcp/{host}:0")
+
+
+def check_viewer_host(host: str, insecure: bool) -> None:
+    """UserError for a viewer on a non-loopback host without ``--insecure``: it has no login."""
+    if viewer_exposed(host) and not insecure:
+        raise UserError(f"--host {host} opens the viewer to the network, and it has no login: anyone who reaches it "
+                        "could start recordings and calibrate; add --insecure to serve it there anyway, or keep the "
+                        "default 127.0.0.1 (and reach it through an SSH tunnel)")
+
+
+def viewer_notice(host: str, port: int) -> str:
+    """What the log and the page say of a viewer served beyond loopback (``--insecure``), or ""."""
+    if not viewer_exposed(host):
+        return ""
+    return (f"--insecure: this viewer (http://{host}:{port}) has no login: anyone on the network who reaches it can "
+            "watch and command this run")
+
+
+def check_record_dir(path: str) -> None:
+    if not os.path.isdir(path):
+        raise UserError(f"--record-dir {path} is not a folder")
+    if not os.access(path, os.W_OK):
+        raise UserError(f"--record-dir {path} is not writable")
 
 
 def _check_readable(path: str) -> None:

@@ -18,6 +18,7 @@ from typing import Any, Callable
 from margsuit.server.pipeline import scheduling
 from margsuit.server.pipeline.config import DEFAULT_LISTEN, RunConfig, load_body_and_calibration
 from margsuit.server.transport import bus, messages
+from margsuit.server.transport.security import PLAIN, BusSecurity
 
 from margsuit.errors import UserError
 
@@ -165,11 +166,13 @@ def source_stage(config: RunConfig, connect: list[str], listen: list[str], wait_
     parsed = parse_source_spec(config.source)
     mapping = parse_mapping(config.mapping) if config.mapping else None
     suits, calibrate = config.suit_ids, config.calibrate
-    with bus.open_session(connect=connect, listen=listen) as session:
+    with bus.open_session(connect=connect, listen=listen, security=config.security()) as session:
         _wait_for_tokens(session, wait_for, stop, timeout_s=15.0)
         if parsed.kind != "replay":
             segments = list((mapping if parsed.kind == "serial" and mapping else default_mapping()).values())
             endpoint = connect[0].replace("0.0.0.0", "<this machine's address>")
+            if config.credentials:
+                endpoint += " --credentials <the studio's worker folder>"
             _wait_for_estimators(session, suits, segments, stop, timeout_s=estimators_timeout_s, endpoint=endpoint)
         token = _announce(session, "source", ready)
         try:
@@ -193,7 +196,7 @@ def source_stage(config: RunConfig, connect: list[str], listen: list[str], wait_
 def worker_stage(config: RunConfig, index: int, connect: list[str], listen: list[str], stop, ready) -> None:
     from margsuit.server.pipeline.worker import Worker
 
-    with bus.open_session(connect=connect, listen=listen) as session:
+    with bus.open_session(connect=connect, listen=listen, security=config.security()) as session:
         worker = Worker(session, config.filter_name, worker_id=f"{socket.gethostname()}-w{index}-{os.getpid()}")
         token = _announce(session, f"worker{index}", ready)
         try:
@@ -206,7 +209,7 @@ def pose_stage(config: RunConfig, connect: list[str], listen: list[str], stop, r
     from margsuit.server.pipeline.pose_service import PoseService
 
     body, calibration = load_body_and_calibration(config.body, config.height_m, config.calibration)
-    with bus.open_session(connect=connect, listen=listen) as session, PoseService(
+    with bus.open_session(connect=connect, listen=listen, security=config.security()) as session, PoseService(
         session, body, calibration, calibrate_at_start=config.calibrate, calibration_path=config.calibration, root=config.root
     ):
         token = _announce(session, "pose", ready)
@@ -214,10 +217,12 @@ def pose_stage(config: RunConfig, connect: list[str], listen: list[str], stop, r
         token.undeclare()
 
 
-def recorder_stage(path: str | None, metadata: dict, connect: list[str], listen: list[str], stop, ready) -> None:
+def recorder_stage(path: str | None, metadata: dict, connect: list[str], listen: list[str], stop, ready,
+                   security: BusSecurity = PLAIN, record_dir: str | None = None) -> None:
     from margsuit.server.recording.recorder import RecorderService
 
-    with bus.open_session(connect=connect, listen=listen) as session, RecorderService(session, path, metadata):
+    with bus.open_session(connect=connect, listen=listen, security=security) as session, \
+            RecorderService(session, path, metadata, record_dir=record_dir):
         token = _announce(session, "recorder", ready)
         stop.wait()
         token.undeclare()

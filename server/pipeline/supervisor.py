@@ -27,6 +27,7 @@ from margsuit.server.pipeline.config import (
     config_metadata,
     load_body_and_calibration,
     validate,
+    viewer_notice,
 )
 from margsuit.server.pipeline.stages import (
     STOP_SIGNALS,
@@ -40,7 +41,7 @@ from margsuit.server.pipeline.stages import (
     stop_signals_held_for_children,
     worker_stage,
 )
-from margsuit.server.transport import bus
+from margsuit.server.transport import bus, security
 from margsuit.skeleton.segments import SEGMENTS
 
 from margsuit import __version__
@@ -95,7 +96,8 @@ class Pipeline:
             "body": {"height_m": body.height_m, "lengths": dict(body.lengths)},
             "calibration": calibration.to_dict(),
         }
-        self._spawn("recorder", recorder_stage, self.stop_rest, connect=connect, listen=listen, path=c.record, metadata=metadata)
+        self._spawn("recorder", recorder_stage, self.stop_rest, connect=connect, listen=listen, path=c.record, metadata=metadata,
+                    security=c.security(), record_dir=c.record_dir)
         waiting.append("recorder")
         if c.source.startswith("replay:"):
             # A replay republishes the recorded orientations and poses itself.
@@ -167,8 +169,17 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
     # Ctrl-C sets the flag too rather than raising KeyboardInterrupt: raised inside a stage's
     # start it cut the data the stage reads (EOFError traceback), and a second Ctrl-C during the
     # drain would have cut the orderly stop short.
+    bus_security = config.security()
+    warning = security.insecure_warning([config.listen], config.connect, bus_security)
+    if warning:
+        log.warning("%s", warning)
+    elif bus_security.credentials is not None:
+        log.info("bus: TLS, peers admitted by the studio's certificates (%s), access control on", bus_security.credentials.source)
+    notice = "" if config.headless else viewer_notice(config.host, config.port)
+    if notice:
+        log.warning("%s", notice)
     previous = {number: signal.signal(number, lambda *_: stop.set()) for number in STOP_SIGNALS}
-    with bus.open_session(connect=config.connect, listen=[config.listen]) as session, \
+    with bus.open_session(connect=config.connect, listen=[config.listen], security=bus_security) as session, \
             bus.watch_connections(session, config.connect, log):
         pipeline = Pipeline(config, config.listen, verbose)
         viewer = None

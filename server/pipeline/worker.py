@@ -25,6 +25,7 @@ from margsuit.estimator import FILTER_NAMES, make_bank
 from margsuit.server.pipeline import scheduling
 from margsuit.server.pipeline.pool import assign
 from margsuit.server.transport import bus, messages
+from margsuit.server.transport.security import PLAIN, BusSecurity
 from margsuit.server.transport.messages import (
     ImuSample,
     Orientation,
@@ -327,7 +328,9 @@ class Worker:
                 publisher.undeclare()
 
 
-def run_worker(connect: list[str], listen: list[str], filter_name: str, stop, worker_id: str | None = None) -> None:
+def run_worker(connect: list[str], listen: list[str], filter_name: str, stop, worker_id: str | None = None,
+               security: BusSecurity = PLAIN) -> None:
     """Open a session, run a worker until ``stop`` (a threading or multiprocessing Event) is set."""
-    with bus.open_session(connect=connect, listen=listen) as session, bus.watch_connections(session, connect, log):
+    with bus.open_session(connect=connect, listen=listen, security=security) as session, \
+            bus.watch_connections(session, connect, log):
         Worker(session, filter_name, worker_id).run(stop)

@@ -2,13 +2,17 @@
 
 A Zenoh callback only stamps the receive time and queues the bytes; one writer thread does
 the rest: opens and finishes files on ``record_start`` / ``record_stop`` Commands (on
-``margsuit/@control/command``; an existing file is never replaced from there: ``NAME-1.mcap``,
-... is taken instead, and ``RecordState.path`` names it), writes messages (log_time = receive
-wall time, publish_time = the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on
-``/<suit>/tf`` so Foxglove shows the avatar, flushes a chunk at least every
-``FLUSH_INTERVAL_S`` (a kill -9 loses at most about that much) and publishes a
+``margsuit/@control/command``), writes messages (log_time = receive wall time, publish_time =
+the message's t_ns), also writes each pose as ``foxglove.FrameTransforms`` on ``/<suit>/tf`` so
+Foxglove shows the avatar, flushes a chunk at least every ``FLUSH_INTERVAL_S`` and syncs it to
+the disk (fsync: a kill -9 or a power cut loses at most about that much) and publishes a
 ``RecordState`` on ``margsuit/@control/record`` at 1 Hz and on every change. A file that
 cannot be written ends that recording with ``RecordState.error``; the session goes on.
+
+A ``record_start`` from the bus (or the viewer) names a plain file in the run's recording folder
+(``record_dir``): a path with a folder part, ``..``, an absolute path or a NUL is refused with
+the reason in ``RecordState.error``. The file is created new (never through a symbolic link);
+when the name exists, ``NAME-1.mcap``, ... is taken instead, and ``RecordState.path`` names it.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import logging
 import os
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import msgspec
 import numpy as np
@@ -105,13 +109,36 @@ def unused_path(path: str) -> str:
     return chosen
 
 
-class _File:
-    """One MCAP file being written: channels by topic, schemas by type."""
+def confined_path(folder: str, name: str) -> str:
+    """``folder/name`` for a plain file name; ValueError says why any other ``name`` is refused."""
+    if not name:
+        raise ValueError("record_start needs a file name")
+    if "\0" in name:
+        raise ValueError("a file name cannot hold a null character (NUL)")
+    if os.path.isabs(name) or "/" in name or (os.altsep and os.altsep in name) or "\\" in name:
+        raise ValueError(f"{name!r} is not a plain file name: recordings started from the viewer or the bus "
+                         f"are written only in the recording folder {folder}")
+    if name in (".", ".."):
+        raise ValueError(f"{name!r} is not a file name")
+    return os.path.join(folder, name)
 
-    def __init__(self, path: str, metadata: dict[str, Any]):
+
+Sync = Callable[[int], None]  # os.fsync, or a function that wraps it (tests observe the calls)
+
+
+class _File:
+    """One MCAP file being written: channels by topic, schemas by type.
+
+    ``exclusive``: the file must be new (O_EXCL, which also refuses a symbolic link in its place).
+    Every ``flush`` writes the chunk in progress and syncs the file to the disk (``sync``)."""
+
+    def __init__(self, path: str, metadata: dict[str, Any], sync: Sync = os.fsync, exclusive: bool = False):
         self.path = path
-        self.stream = open(path, "wb")  # noqa: SIM115 - closed in finish()
+        self.sync = sync
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_EXCL if exclusive else os.O_TRUNC)
+        self.stream = os.fdopen(os.open(path, flags, 0o644), "wb")  # noqa: SIM115 - closed in finish()
         try:
+            _sync_folder(path, sync)  # the file's name survives a power cut too
             self.writer = Writer(self.stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
             self.writer.start(profile="", library=f"margsuit {margsuit.__version__}")
             self.schemas: dict[str, int] = {}
@@ -152,12 +179,15 @@ class _File:
         self.messages += 1
 
     def flush(self) -> None:
+        """The chunk in progress to the file, and the file to the disk."""
         self.writer.flush()
+        self.sync(self.stream.fileno())
 
     def finish(self) -> None:
         try:
             self.writer.finish()
             self.stream.flush()
+            self.sync(self.stream.fileno())
         finally:
             self.stream.close()
 
@@ -168,12 +198,27 @@ class _File:
             pass
 
 
-class RecorderService:
-    """Record ``margsuit/**`` to MCAP; a context manager. ``path=None`` waits for ``record_start``."""
+def _sync_folder(path: str, sync: Sync) -> None:
+    descriptor = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+    try:
+        sync(descriptor)
+    finally:
+        os.close(descriptor)
 
-    def __init__(self, session: Any, path: str | None = None, metadata: dict[str, Any] | None = None):
+
+class RecorderService:
+    """Record ``margsuit/**`` to MCAP; a context manager. ``path=None`` waits for ``record_start``.
+
+    ``record_dir``: the folder that ``record_start`` commands write in (default: the working
+    folder now). ``sync``: how a flushed file is synced to the disk (os.fsync).
+    """
+
+    def __init__(self, session: Any, path: str | None = None, metadata: dict[str, Any] | None = None,
+                 record_dir: str | None = None, sync: Sync = os.fsync):
         self.session = session
         self.initial_path = path
+        self.record_dir = os.path.abspath(record_dir if record_dir is not None else os.getcwd())
+        self.sync = sync
         # name -> dict of values, one MCAP metadata record each; plain values go into the "margsuit" record
         self.metadata: dict[str, Any] = {
             name: dict(values) if isinstance(values, dict) else values for name, values in (metadata or {}).items()
@@ -253,14 +298,16 @@ class RecorderService:
 
     _last_count = 0
 
-    def start(self, path: str) -> bool:
-        """Begin a new file (finishing the current one); False and ``error`` set when it cannot be opened."""
+    def start(self, path: str, exclusive: bool = False) -> bool:
+        """Begin a new file (finishing the current one); False and ``error`` set when it cannot be opened.
+
+        ``exclusive``: only a new file (see _File)."""
         self.stop()
         path = os.path.expanduser(path)
         with self._lock:
             self._path = path
             try:
-                self._file = _File(path, self.metadata)
+                self._file = _File(path, self.metadata, self.sync, exclusive)
                 self._error = ""
                 self._last_count = 0
                 log.info("recording to %s", path)
@@ -312,14 +359,18 @@ class RecorderService:
                     self._fail(error)
 
     def flush(self) -> None:
-        """Write everything received so far to disk (tests and shutdown)."""
+        """Write everything received so far to the file and sync it to the disk; a failure ends the file."""
         self._drain()
+        failed = False
         with self._lock:
             if self._file is not None:
                 try:
                     self._file.flush()
                 except OSError as error:
                     self._fail(error)
+                    failed = True
+        if failed:
+            self._publish_state()
 
     # -- inside ---------------------------------------------------------------------------
 
@@ -335,12 +386,7 @@ class RecorderService:
             now = time.monotonic()
             if now >= next_flush:
                 next_flush = now + FLUSH_INTERVAL_S
-                with self._lock:
-                    if self._file is not None:
-                        try:
-                            self._file.flush()
-                        except OSError as error:
-                            self._fail(error)
+                self.flush()
             if now >= next_state:
                 next_state = now + STATE_INTERVAL_S
                 self._publish_state()
@@ -403,13 +449,21 @@ class RecorderService:
 
     def _obey(self, command: messages.Command) -> None:
         if command.action == "record_start":
-            path = command.args.get("path") if isinstance(command.args, dict) else None
-            if not isinstance(path, str) or not path:
-                self._error = "record_start needs a path"
+            name = command.args.get("path") if isinstance(command.args, dict) else None
+            try:
+                if not isinstance(name, str):
+                    raise ValueError("record_start needs a file name (args.path)")
+                path = confined_path(self.record_dir, name)
+            except ValueError as reason:
+                # Refused: the state names the request as it came (the viewer matches its answer by it).
+                with self._lock:
+                    if self._file is None:  # (a recording going on goes on, under its own name)
+                        self._path = name if isinstance(name, str) else ""
+                    self._error = f"record_start refused: {reason}"
                 log.error("%s", self._error)
                 self._publish_state()
                 return
-            self.start(unused_path(os.path.expanduser(path)))
+            self.start(unused_path(path), exclusive=True)
         elif command.action == "record_stop":
             self.stop()
 

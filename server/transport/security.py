@@ -150,7 +150,7 @@ def exposed(endpoints) -> list[str]:
 
 def check_exposure(listen, connect, security: BusSecurity) -> None:
     """UserError unless the endpoints fit the security: credentials, loopback only, or ``--insecure``."""
-    endpoints = [*listen, *connect]
+    endpoints = [*connect, *listen]
     if security.credentials is not None:
         plain = [endpoint for endpoint in endpoints if not endpoint.startswith("tls/")]
         if plain:
@@ -161,7 +161,7 @@ def check_exposure(listen, connect, security: BusSecurity) -> None:
     if outside and not security.insecure:
         raise UserError(
             f"{outside[0]} reaches beyond this machine and the bus has no credentials: anyone on the network could "
-            "join it, publish samples and send commands. Give --credentials FOLDER (made by `margsuit credentials "
+            "join it, publish samples and send commands. Give --credentials (a folder made by `margsuit credentials "
             "make DIR`), or --insecure to run it unauthenticated and unencrypted anyway"
         )
 
