@@ -2,7 +2,9 @@
 
 Machine ``a`` holds the bridge (10.77.0.1/24); machines b, c, ... hang off it by veth pairs
 (10.77.0.2, .3, ...). Each runs with its own network stack (its loopback is not the others')
-and its own host name, so nothing can pass over 127.0.0.1. Needs root and iproute2, as on CI.
+and its own host name, so nothing can pass over 127.0.0.1. Needs root and iproute2, as on CI
+(skipped elsewhere, saying so). The plain-TCP recipes say ``--insecure`` (a bus beyond loopback
+without credentials is refused otherwise); the studio's recipe uses credentials and TLS.
 """
 
 from __future__ import annotations
@@ -26,7 +28,10 @@ from margsuit.skeleton.segments import SEGMENTS
 
 from conftest import margsuit_command
 
-pytestmark = pytest.mark.slow
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root (CI runs these as root)"),
+]
 
 PORT = 7447  # each machine has its own stack: the port is free there whatever runs on this host
 _serial = itertools.count()
@@ -150,13 +155,13 @@ def read_recording(path: Path):
 def test_a_worker_listens_where_the_others_can_reach_it(lan):
     """Its default listen endpoint is on the interface that reaches --connect (gossiped to peers)."""
     _, b = lan(1)
-    code = ("import sys; from margsuit.server import bus; "
+    code = ("import sys; from margsuit.server.transport import bus; "
             "print(*(bus.listen_towards([e]) for e in sys.argv[1:]))")
     out = subprocess.run(["ip", "netns", "exec", b.netns, sys.executable, "-c", code,
-                          "tcp/10.77.0.1:7447", "tcp/192.0.2.1:7447", "tcp/127.0.0.1:7447"],
+                          "tcp/10.77.0.1:7447", "tcp/192.0.2.1:7447", "tcp/127.0.0.1:7447", "tls/10.77.0.1:7447"],
                          capture_output=True, text=True, check=True).stdout.split()
-    # The LAN address; no route yet: every interface; a run on this machine: loopback.
-    assert out == [f"tcp/{b.address}:0", "tcp/0.0.0.0:0", "tcp/127.0.0.1:0"]
+    # The LAN address; no route yet: every interface; a run on this machine: loopback; TLS stays TLS.
+    assert out == [f"tcp/{b.address}:0", "tcp/0.0.0.0:0", "tcp/127.0.0.1:0", f"tls/{b.address}:0"]
 
 
 def test_a_worker_on_another_machine_does_all_the_estimation(lan, tmp_path):
@@ -164,11 +169,11 @@ def test_a_worker_on_another_machine_does_all_the_estimation(lan, tmp_path):
     a, b = lan(1)
     recording = tmp_path / "x.mcap"
     run = a.start(tmp_path / "run.log", "run", "--headless", "--workers", "0", "--listen", f"tcp/0.0.0.0:{PORT}",
-                  "--duration", "4", "--record", str(recording))
+                  "--duration", "4", "--record", str(recording), "--insecure")
     # No estimator anywhere yet: the run says what it waits for, and for which command.
     waiting = _wait_for_line(tmp_path / "run.log", "waiting for estimator workers", run)
     assert f"margsuit worker --connect tcp/<this machine's address>:{PORT}" in waiting
-    worker = b.start(tmp_path / "worker.log", "worker", "--connect", f"tcp/{a.address}:{PORT}")
+    worker = b.start(tmp_path / "worker.log", "worker", "--connect", f"tcp/{a.address}:{PORT}", "--insecure")
     try:
         assert run.wait(timeout=90) == 0, (tmp_path / "run.log").read_text()[-3000:]
     finally:
@@ -202,9 +207,9 @@ def test_two_workers_on_two_other_machines_share_the_segments(lan, tmp_path):
     a, b, c = lan(2)
     recording = tmp_path / "x.mcap"
     endpoint = f"tcp/{a.address}:{PORT}"
-    workers = [m.start(tmp_path / f"{m.name}.log", "worker", "--connect", endpoint) for m in (b, c)]
+    workers = [m.start(tmp_path / f"{m.name}.log", "worker", "--connect", endpoint, "--insecure") for m in (b, c)]
     run = a.start(tmp_path / "run.log", "run", "--headless", "--workers", "0", "--listen", endpoint,
-                  "--duration", "6", "--record", str(recording))
+                  "--duration", "6", "--record", str(recording), "--insecure")
     try:
         assert run.wait(timeout=90) == 0, (tmp_path / "run.log").read_text()[-3000:]
     finally:
@@ -240,9 +245,9 @@ def test_a_run_connects_out_to_a_worker_that_listens(lan, tmp_path):
     a, b = lan(1)
     recording = tmp_path / "x.mcap"
     endpoint = f"tcp/{b.address}:{PORT}"
-    worker = b.start(tmp_path / "worker.log", "worker", "--listen", endpoint)
+    worker = b.start(tmp_path / "worker.log", "worker", "--listen", endpoint, "--insecure")
     run = a.start(tmp_path / "run.log", "run", "--headless", "--workers", "0", "--connect", endpoint,
-                  "--duration", "4", "--record", str(recording))
+                  "--duration", "4", "--record", str(recording), "--insecure")
     try:
         assert run.wait(timeout=90) == 0, (tmp_path / "run.log").read_text()[-3000:]
     finally:
@@ -270,7 +275,7 @@ def test_a_worker_that_cannot_reach_its_endpoint_says_so_and_stops_on_ctrl_c(lan
     _, b = lan(1)
     log = tmp_path / "worker.log"
     endpoint = f"tcp/{host}:{PORT}"
-    worker = b.start(log, "worker", "--connect", endpoint)
+    worker = b.start(log, "worker", "--connect", endpoint, "--insecure")
     try:
         line = _wait_for_line(log, "cannot reach", worker)
     finally:
@@ -284,10 +289,53 @@ def test_a_run_whose_connect_endpoint_is_down_warns_and_runs_on(lan, tmp_path):
     a, _ = lan(1)
     log = tmp_path / "run.log"
     run = a.start(log, "run", "--headless", "--workers", "1", "--listen", f"tcp/{a.address}:{PORT}",
-                  "--connect", "tcp/10.77.0.2:7000", "--duration", "3")
+                  "--connect", "tcp/10.77.0.2:7000", "--duration", "3", "--insecure")
     try:
         line = _wait_for_line(log, "cannot reach", run)
         assert run.wait(timeout=60) == 0, log.read_text()[-3000:]
     finally:
         _stop(run)
     assert "tcp/10.77.0.2:7000" in line and "connection refused" in line, line
+
+
+def test_the_studio_recipe_admits_its_worker_and_nobody_else(lan, tmp_path):
+    """docs/several-machines.md end to end: credentials made once, the server folder on a, the worker
+    folder on b; c tries without credentials (plain TCP, --insecure) and with another studio's. Only
+    b estimates; c is never connected, and the plain bus is refused without --insecure."""
+    from margsuit.server.transport.security import make_credentials
+
+    a, b, c = lan(2)
+    make_credentials(str(tmp_path / "studio"))
+    make_credentials(str(tmp_path / "other"))
+    recording = tmp_path / "x.mcap"
+    endpoint = f"tls/{a.address}:{PORT}"
+    refused = subprocess.run(a.command("run", "--headless", "--listen", f"tcp/0.0.0.0:{PORT}", "--duration", "1"),
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and "--credentials" in refused.stderr and "--insecure" in refused.stderr, refused.stderr
+    run = a.start(tmp_path / "run.log", "run", "--headless", "--workers", "0", "--listen", f"tls/0.0.0.0:{PORT}",
+                  "--credentials", str(tmp_path / "studio" / "server"), "--duration", "4", "--record", str(recording))
+    waiting = _wait_for_line(tmp_path / "run.log", "waiting for estimator workers", run)
+    assert f"tls/<this machine's address>:{PORT} --credentials" in waiting
+    intruders = [c.start(tmp_path / "plain.log", "worker", "--connect", f"tcp/{a.address}:{PORT}", "--insecure"),
+                 c.start(tmp_path / "other.log", "worker", "--connect", endpoint,
+                         "--credentials", str(tmp_path / "other" / "worker"))]
+    for name, intruder in zip(("plain.log", "other.log"), intruders):
+        _wait_for_line(tmp_path / name, "cannot reach", intruder)  # tried, and refused
+    worker = b.start(tmp_path / "worker.log", "worker", "--connect", endpoint,
+                     "--credentials", str(tmp_path / "studio" / "worker"))
+    try:
+        assert run.wait(timeout=90) == 0, (tmp_path / "run.log").read_text()[-3000:]
+    finally:
+        _stop(run)
+        codes = [_stop(process) for process in (worker, *intruders)]
+    assert codes == [0, 0, 0], [(tmp_path / name).read_text()[-2000:] for name in ("worker.log", "plain.log", "other.log")]
+    assert f"connected to {endpoint}" in (tmp_path / "worker.log").read_text()
+    for name in ("plain.log", "other.log"):
+        assert "connected to" not in (tmp_path / name).read_text(), name
+    imu, orientations, health, poses = read_recording(recording)
+    for segment in SEGMENTS:
+        seqs = {seq for seq, _, _ in orientations[segment]}
+        assert min(imu[segment]) in seqs, segment  # nothing lost: even the first sample was estimated
+        assert len(seqs & set(imu[segment])) >= 0.99 * len(imu[segment]) >= 300, (segment, len(seqs), len(imu[segment]))
+        assert all(worker.startswith("machine-b-") for _, worker, _ in orientations[segment]), segment
+    assert {h["host"] for h in health} == {"machine-b"} and poses >= 300
