@@ -197,7 +197,8 @@ def worker_stage(config: RunConfig, index: int, connect: list[str], listen: list
     from margsuit.server.pipeline.worker import Worker
 
     with bus.open_session(connect=connect, listen=listen, security=config.security()) as session:
-        worker = Worker(session, config.filter_name, worker_id=f"{socket.gethostname()}-w{index}-{os.getpid()}")
+        worker = Worker(session, config.filter_name, worker_id=f"{socket.gethostname()}-w{index}-{os.getpid()}",
+                        unique_check=False)  # a pid in the id: unique
         token = _announce(session, f"worker{index}", ready)
         try:
             worker.run(stop)

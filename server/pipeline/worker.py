@@ -5,7 +5,13 @@ same sensors (from ``margsuit/*/status``) and compute the same assignment (serve
 Samples of its segments arrive on ``margsuit/<suit>/imu/<segment>``, are queued by the Zenoh
 callbacks, and are processed in batches by one thread: one ``bank.update`` per round, then
 ``margsuit/<suit>/orientation/<segment>`` is published for every sample. A segment taken over
-from a dead worker restarts from the Gauss-Newton quaternion of its next sample.
+from a dead worker restarts from the Gauss-Newton quaternion of its next sample; a filter whose
+output is not finite restarts likewise, keeping what it learnt (gyroscope bias, field reference).
+
+A worker whose id was chosen by the user (``--id``) first waits to be connected to the run and
+for the pool's tokens to reach it, and refuses to join (UserError) when a worker of that id is
+already there; two started at once find out from each other's health, and the one whose host
+and pid sort last leaves (UserError).
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ SLOTS_PER_BANK = 256
 BATCH_WINDOW_S = 0.001  # s, longest wait for the rest of a tick once its first sample is in
 STATUS_PERIOD_S = 1.0
 SENSOR_FORGET_S = 5.0  # a sensor absent from status this long is no longer assigned
+JOIN_SETTLE_S = 1.0  # s after the run is reached, for the other workers' tokens to arrive (gossip, then links)
 
 
 @dataclass
@@ -70,16 +77,22 @@ class _Counters:
 class Worker:
     """The worker's state and its processing loop; ``run(stop)`` blocks until stop is set."""
 
-    def __init__(self, session: zenoh.Session, filter_name: str = "marins", worker_id: str | None = None):
+    def __init__(self, session: zenoh.Session, filter_name: str = "marins", worker_id: str | None = None,
+                 unique_check: bool | None = None):
+        """``unique_check``: refuse to join when a worker of this id is in the pool (default: when the id is given)."""
         if filter_name not in FILTER_NAMES:
             raise UserError(f"unknown filter {filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
         self.session = session
         self.filter_name = filter_name
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+        self.unique_check = worker_id is not None if unique_check is None else unique_check
+        self.host = socket.gethostname()
+        self._run_reached = threading.Event()  # a status of the run (not of a worker) has come
+        self._duplicate = ""  # why this worker must leave: another of its id runs
         self.banks = [make_bank(filter_name, SLOTS_PER_BANK)]
         self.free_slots = list(range(SLOTS_PER_BANK - 1, -1, -1))
         self.segments: dict[str, _Segment] = {}  # "<suit>/<segment>" -> its filter
-        self.live_workers: set[str] = {self.id}
+        self.live_workers: set[str] = set()  # from the pool's liveliness tokens (ours once declared)
         self.sensors_seen: dict[str, float] = {}  # "<suit>/<segment>" -> monotonic time last in status
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.counters = _Counters()
@@ -108,7 +121,9 @@ class Worker:
         except Exception:  # a malformed status is not ours to crash on
             return
         if status.source.startswith("worker"):
+            self._check_duplicate(status)
             return
+        self._run_reached.set()
         suit = str(sample.key_expr).split("/")[1]
         now = time.monotonic()
         new = False
@@ -119,6 +134,28 @@ class Worker:
                 self.sensors_seen[key] = now
         if new:
             self._changed.set()
+
+    def _check_duplicate(self, status: Status) -> None:
+        """Another worker of this id (another host or pid): the one whose (host, pid) sorts last leaves."""
+        for health in status.workers:
+            if health.worker != self.id or (health.host, health.pid) == (self.host, os.getpid()):
+                continue
+            if (self.host, os.getpid()) > (health.host, health.pid) and not self._duplicate:
+                self._duplicate = (f"another worker with id {self.id!r} runs on {health.host} (pid {health.pid}): "
+                                   "both would run the same segments; this one leaves: give each worker its own --id")
+
+    def _wait_until_unique(self, stop: threading.Event) -> None:
+        """Wait for the run and the pool's tokens; UserError when a worker of our id is there."""
+        reached = False
+        while not stop.is_set() and not (reached := self._run_reached.wait(0.1)):
+            pass
+        if reached:
+            stop.wait(JOIN_SETTLE_S)
+        with self._lock:
+            taken = self.id in self.live_workers
+        if taken:
+            raise UserError(f"a worker with id {self.id!r} is already in the pool: both would run the same segments; "
+                            "give this one another --id (or none: a unique one is made)")
 
     # ---- assignment (processing thread) ----
 
@@ -239,10 +276,11 @@ class Worker:
             )
         finite = np.isfinite(q).all(axis=1)
         if not finite.all():
-            # A filter that diverged (or a sample it could not use) restarts from its next sample.
+            # A filter that diverged (or a sample it could not use) restarts from its next sample,
+            # keeping its gyroscope bias and field reference (the filter's own carry-over rule).
             for row in np.flatnonzero(~finite):
                 segment = items[row][0]
-                self.banks[segment.slot // SLOTS_PER_BANK].reset(np.array([segment.slot % SLOTS_PER_BANK]))
+                self.banks[segment.slot // SLOTS_PER_BANK].restart(np.array([segment.slot % SLOTS_PER_BANK]))
                 segment.restarted = True
                 self.counters.restarts += 1
                 if self.counters.restarts <= 10:
@@ -288,9 +326,19 @@ class Worker:
     def run(self, stop: threading.Event) -> None:
         """Join the pool and process samples until ``stop`` is set; always leaves the bus clean."""
         self._stop_event = stop
-        token = self.session.liveliness().declare_token(bus.worker_token(self.id))
         members = self.session.liveliness().declare_subscriber(bus.WORKER_TOKENS, self._on_worker_token, history=True)
         status_sub = self.session.declare_subscriber("margsuit/*/status", self._on_status)
+        token = None
+        try:
+            if self.unique_check:
+                self._wait_until_unique(stop)
+            token = self.session.liveliness().declare_token(bus.worker_token(self.id))
+        except BaseException:
+            status_sub.undeclare()
+            members.undeclare()
+            raise
+        with self._lock:
+            self.live_workers.add(self.id)
         status_publishers: dict[str, zenoh.Publisher] = {}
         log.info("worker %s joined the pool (filter %s)", self.id, self.filter_name)
         next_status = time.monotonic()
@@ -299,6 +347,8 @@ class Worker:
         realtime = scheduling.current() == "realtime"
         try:
             while not stop.is_set():
+                if self._duplicate:
+                    raise UserError(self._duplicate)
                 now = time.monotonic()
                 if (self._changed.is_set() or now >= next_rebalance) and not stop.is_set():
                     self._changed.clear()
