@@ -8,8 +8,8 @@ callbacks, and are processed in batches by one thread: one ``bank.update`` per r
 from a dead worker restarts from the Gauss-Newton quaternion of its next sample; a filter whose
 output is not finite restarts likewise, keeping what it learnt (gyroscope bias, field reference).
 
-A worker whose id was chosen by the user (``--id``) first waits to be connected to the run and
-for the pool's tokens to reach it, and refuses to join (UserError) when a worker of that id is
+A worker whose id was chosen by the user (``--id``) first waits to be connected (to the run, a
+router or another worker) and for the pool's tokens to reach it (JOIN_SETTLE_S), and refuses to join (UserError) when a worker of that id is
 already there; two started at once find out from each other's health, and the one whose host
 and pid sort last leaves (UserError).
 """
@@ -47,7 +47,7 @@ SLOTS_PER_BANK = 256
 BATCH_WINDOW_S = 0.001  # s, longest wait for the rest of a tick once its first sample is in
 STATUS_PERIOD_S = 1.0
 SENSOR_FORGET_S = 5.0  # a sensor absent from status this long is no longer assigned
-JOIN_SETTLE_S = 1.0  # s after the run is reached, for the other workers' tokens to arrive (gossip, then links)
+JOIN_SETTLE_S = 1.0  # s after the first peer, for the other workers' tokens to arrive (gossip, then links)
 
 
 @dataclass
@@ -87,7 +87,6 @@ class Worker:
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
         self.unique_check = worker_id is not None if unique_check is None else unique_check
         self.host = socket.gethostname()
-        self._run_reached = threading.Event()  # a status of the run (not of a worker) has come
         self._duplicate = ""  # why this worker must leave: another of its id runs
         self.banks = [make_bank(filter_name, SLOTS_PER_BANK)]
         self.free_slots = list(range(SLOTS_PER_BANK - 1, -1, -1))
@@ -123,7 +122,6 @@ class Worker:
         if status.source.startswith("worker"):
             self._check_duplicate(status)
             return
-        self._run_reached.set()
         suit = str(sample.key_expr).split("/")[1]
         now = time.monotonic()
         new = False
@@ -145,12 +143,10 @@ class Worker:
                                    "both would run the same segments; this one leaves: give each worker its own --id")
 
     def _wait_until_unique(self, stop: threading.Event) -> None:
-        """Wait for the run and the pool's tokens; UserError when a worker of our id is there."""
-        reached = False
-        while not stop.is_set() and not (reached := self._run_reached.wait(0.1)):
-            pass
-        if reached:
-            stop.wait(JOIN_SETTLE_S)
+        """Wait to be connected and for the pool's tokens; UserError when a worker of our id is there."""
+        while not stop.is_set() and not list(self.session.info.peers_zid()):
+            stop.wait(0.05)
+        stop.wait(JOIN_SETTLE_S)
         with self._lock:
             taken = self.id in self.live_workers
         if taken:
