@@ -5,15 +5,19 @@ SerialException, or the path vanishes) it reports it, retries with a doubling ba
 resumes when the device comes back at the same path. ``HubDecoder`` turns parsed frames and
 lines into ImuSamples: the wrapping u32 hub time becomes int-ns sensor time (anchored on the
 wall clock at the first sample), frame sequence gaps count as drops, and a sample not newer
-than the last one of its sensor is dropped as a duplicate.
+than the last one of its sensor is dropped as a duplicate when it repeats one received before
+(a hub repeats its last frames after a replug); a new one behind its sensor's last sample is a
+restarted hub, whose clock starts again near 0 (even less than HUB_RESET_US back).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import os
 import stat
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -37,7 +41,8 @@ log = logging.getLogger("margsuit.serial")
 READ_TIMEOUT_S = 0.05  # s, longest a read blocks, so that stop and status are checked
 BACKOFF_START_S = 0.1  # s, first wait before reopening a lost port
 BACKOFF_MAX_S = 2.0  # s, longest wait between reopen attempts
-HUB_RESET_US = 1_000_000  # us: hub time going back more than this is a hub restart
+HUB_RESET_US = 1_000_000  # us: hub time going back more than this is a hub restart (less: see HubDecoder)
+RECENT_ITEMS = 4096  # frames and lines remembered to tell a repeat from a restarted hub
 DAMAGE_LOG_S = 5.0  # s, link damage is logged when first seen, then at most this often (status has it at 2 Hz)
 NO_DATA_S = 3.0  # s of an open port without a byte before the log says so
 
@@ -66,6 +71,11 @@ class HubClock:
         t_ns = self._anchor_ns + self._unwrapped_us * 1000
         self._newest_ns = max(self._newest_ns, t_ns)
         return t_ns
+
+    def restart(self, hub_time_us: int, wall_ns: int) -> int:
+        """A hub restart that the time alone did not show (it went back less than HUB_RESET_US)."""
+        self.resets += 1
+        return self._restart(hub_time_us, wall_ns)
 
     def _restart(self, hub_time_us: int, wall_ns: int) -> int:
         # A restarted hub continues after everything already published.
@@ -102,12 +112,23 @@ class HubDecoder:
     duplicates: int = 0
     unmapped: dict[int, int] = field(default_factory=dict)  # hub index -> samples ignored
     _tracks: dict[int, _SensorTrack] = field(default_factory=dict)
+    _recent: collections.OrderedDict = field(default_factory=collections.OrderedDict)  # items seen lately
 
     def decode(self, items: list[Frame | Line], wall_ns: int | None = None) -> list[DecodedSample]:
         wall_ns = time.time_ns() if wall_ns is None else wall_ns
         out: list[DecodedSample] = []
         for item in items:
             t_ns = self.clock.to_ns(item.hub_time_us, wall_ns)
+            # Behind its sensors' last samples: a repeat of an item already received is a duplicate
+            # (dropped below); anything else comes from a restarted hub, whose clock went back less
+            # than HUB_RESET_US (it restarted within a second of starting): before, its samples were
+            # all dropped as duplicates until its time passed the old one, up to a second of them.
+            fingerprint = _fingerprint(item)
+            if fingerprint not in self._recent and self._behind(item, t_ns):
+                t_ns = self.clock.restart(item.hub_time_us, wall_ns)
+            self._recent[fingerprint] = None
+            if len(self._recent) > RECENT_ITEMS:
+                self._recent.popitem(last=False)
             if isinstance(item, Frame):
                 records = item.records
                 values = records["values"].tolist()
@@ -116,6 +137,10 @@ class HubDecoder:
             else:
                 self._take(out, item.index, item.flags, item.values, t_ns, None)
         return out
+
+    def _behind(self, item: Frame | Line, t_ns: int) -> bool:
+        indices = item.records["index"].tolist() if isinstance(item, Frame) else [item.index]
+        return any(track.last_t_ns >= t_ns for index in indices if (track := self._tracks.get(index)) is not None)
 
     def _take(self, out, index, flags, row, t_ns, frame_sequence) -> None:
         segment = self.mapping.get(index)
@@ -147,6 +172,13 @@ class HubDecoder:
         mag = None if flags & FLAG_MAG_INVALID else (row[6], row[7], row[8])
         sample = messages.ImuSample(t_ns, track.seq, (row[0], row[1], row[2]), (row[3], row[4], row[5]), mag, flags, index)
         out.append(DecodedSample(index, segment, sample, dropped))
+
+
+def _fingerprint(item: Frame | Line) -> tuple:
+    """What tells a repeated frame or line from a new one: time, sequence or sensor, and the values."""
+    if isinstance(item, Frame):
+        return (item.hub_time_us, item.sequence, item.records.tobytes())
+    return (item.hub_time_us, item.index, item.flags, struct.pack(f"{len(item.values)}d", *item.values))
 
 
 def check_port(port: str) -> None:

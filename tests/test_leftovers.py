@@ -1,4 +1,4 @@
-"""Left-overs of the worker pool (issue 16): one worker per id; a restart keeps what a filter learnt."""
+"""Left-overs (issue 16): one worker per id; a restart keeps what a filter learnt; a quickly restarted hub loses nothing."""
 
 from __future__ import annotations
 
@@ -10,6 +10,9 @@ import time
 
 import numpy as np
 
+from margsuit.server.acquisition import protocol
+from margsuit.server.acquisition.protocol import Frame
+from margsuit.server.acquisition.serial_source import HubDecoder
 from margsuit.server.pipeline.worker import Worker
 from margsuit.server.transport import bus, messages
 from margsuit.server.transport.messages import ImuSample, Orientation, SensorHealth, Status
@@ -107,3 +110,22 @@ def test_a_restart_after_a_non_finite_output_keeps_the_gyro_bias_and_field_refer
     by_seq = {o.seq: o for o in received}
     assert 50 not in by_seq  # the non-finite one is not published
     assert by_seq[51].restarted and np.isfinite(by_seq[51].q).all()
+
+
+def test_a_hub_restarted_within_a_second_loses_no_sample():
+    """Its clock went back less than HUB_RESET_US: taken for small jitter, every sample of the restarted
+    hub was dropped as a duplicate until its time passed the old one (up to a second of samples)."""
+    rng = np.random.default_rng(3)
+
+    def run(start_k: int, count: int) -> list[Frame]:  # hub time and sequence from 0 at each start
+        return [Frame(10_000 * k, k, protocol.records_array([0, 1], 0, rng.normal(size=(2, 3)), rng.normal(size=(2, 3)), None))
+                for k in range(start_k, start_k + count)]
+
+    decoder = HubDecoder({0: "pelvis", 1: "torso"})
+    before = run(0, 50)  # 0.5 s of samples, then the hub restarts
+    out = decoder.decode(before, wall_ns=1_000_000_000) + decoder.decode(before[-5:], wall_ns=1_600_000_000)  # a replug repeat
+    out += decoder.decode(run(0, 50), wall_ns=1_700_000_000)
+    pelvis = [d.sample for d in out if d.segment == "pelvis"]
+    assert len(pelvis) == 100 and decoder.duplicates == 2 * 5  # only the repeated frames were dropped
+    assert all(later.t_ns > earlier.t_ns for earlier, later in zip(pelvis, pelvis[1:]))
+    assert [s.seq for s in pelvis] == list(range(100)) and decoder.clock.resets == 1
