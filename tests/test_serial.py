@@ -386,4 +386,3 @@ def test_an_unmapped_hub_index_and_a_silent_port_are_said_in_the_log(sessions, h
     logged = [r.getMessage() for r in caplog.records]
     assert any("no data received" in m for m in logged), logged
     assert sum("hub index 9 is not mapped" in m for m in logged) == 1, logged
-
