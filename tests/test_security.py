@@ -194,3 +194,24 @@ def test_off_loopback_without_credentials_is_refused_unless_insecure(studio):
         pass  # said in so many words: opened
     assert security.insecure_warning(["tcp/0.0.0.0:7447"], [], BusSecurity(insecure=True)).startswith("--insecure")
     assert security.insecure_warning(["tcp/127.0.0.1:7447"], [], BusSecurity(insecure=True)) == ""
+
+
+def test_the_viewer_beyond_loopback_needs_insecure_and_then_says_so_on_the_page(run_cli, http_port):
+    from margsuit.server.pipeline.config import viewer_notice
+    from margsuit.web.viewer import Viewer
+
+    refused = run_cli("run", "--host", "0.0.0.0", "--port", str(http_port), "--duration", "1")
+    assert refused.returncode == 2 and "has no login" in refused.stderr and "--insecure" in refused.stderr, refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+    notice = viewer_notice("0.0.0.0", http_port)
+    assert notice.startswith("--insecure") and viewer_notice("127.0.0.1", http_port) == ""
+    with bus.open_session() as session, Viewer(session, ["suit0"], host="0.0.0.0", port=http_port, notice=notice) as viewer:
+        assert viewer._notice_text.content == f"**{notice}**"
+
+
+def test_a_run_beyond_loopback_without_credentials_is_refused_in_one_line(run_cli):
+    result = run_cli("run", "--headless", "--listen", "tcp/0.0.0.0:7447", "--duration", "1")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "--credentials" in result.stderr and "--insecure" in result.stderr
+    worker = run_cli("worker", "--connect", "tcp/192.0.2.1:7447")
+    assert worker.returncode == 2 and "tcp/192.0.2.1:7447 reaches beyond this machine" in worker.stderr

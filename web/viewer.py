@@ -144,6 +144,7 @@ class Viewer:
         countdown_s: float = 3.0,  # s between the calibrate click and the command
         plot_window_s: float = 10.0,  # s of history in the plots
         shadows: bool = True,  # avatars cast shadows on the floor (costly with software WebGL)
+        notice: str = "",  # a warning shown at the top of the panel (e.g. served beyond loopback with --insecure)
     ) -> None:
         if not suits:
             raise UserError("the viewer needs at least one suit")
@@ -161,6 +162,7 @@ class Viewer:
         self.countdown_s = countdown_s
         self.plot_window_s = plot_window_s
         self.shadows = shadows
+        self.notice = notice
         self.server: viser.ViserServer | None = None
         self.renders = 0  # scene updates done (for tests and benchmarks)
         self.render_errors = 0  # exceptions caught in the render thread (logged)
@@ -454,6 +456,7 @@ class Viewer:
 
     def _build_panel(self) -> None:
         gui = self.server.gui
+        self._notice_text = gui.add_markdown(f"**{self.notice}**") if self.notice else None
         self._connection_text = gui.add_markdown(self._connection_markdown())
 
         with gui.add_folder("Suit"):

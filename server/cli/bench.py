@@ -27,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stage scheduling of the capacity runs (default auto, as `margsuit run`)",
     )
     parser.add_argument("--only", choices=("latency", "capacity"), help="run only this part (default both)")
+    parser.add_argument(
+        "--tls", action="store_true", help="measure each part on plain TCP and on TLS with access control, in the same run"
+    )
 
 
 def check(args: argparse.Namespace) -> None:

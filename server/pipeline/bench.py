@@ -13,13 +13,17 @@ suits (15 sensors at 100 Hz) whose every sample becomes an orientation and every
 in real time (the pose of a tick is published within 100 ms of its sensor time, p99; the
 simulator stamps a sample with the wall time of its slot and the pose service stamps the pose
 with the wall time it publishes it, so this lag is measured without the bench's own subscriber).
+With ``--tls`` every measurement is made twice in the same run, on plain TCP and on the studio's
+TLS with access control (credentials made for the bench in a temporary folder), one after the other.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
 import os
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,7 +32,8 @@ import numpy as np
 from margsuit.server.pipeline import scheduling
 from margsuit.server.pipeline.config import RunConfig
 from margsuit.server.pipeline.supervisor import Pipeline
-from margsuit.server.transport import bus, messages
+from margsuit.server.transport import bus, messages, security
+from margsuit.server.transport.security import PLAIN, BusSecurity
 from margsuit.server.transport.messages import ImuSample, Orientation, Pose
 
 REALTIME_P99_S = 0.100
@@ -56,9 +61,10 @@ def _measure(config: RunConfig, duration_s: float, samples: bool = False) -> Pro
     With ``samples`` the bench also subscribes to every imu stream and times each pose from the
     arrival of the samples it contains (their publication as seen on the bus).
     """
-    endpoint = bus.free_tcp_endpoint()
+    bus_security = config.security()
+    endpoint = bus.free_tcp_endpoint(protocol="tls" if bus_security.credentials else "tcp")
     probe = Probe()
-    with bus.open_session(listen=[endpoint]) as session:
+    with bus.open_session(listen=[endpoint], security=bus_security) as session:
         received: list[tuple[str, bytes]] = []  # orientations, decoded after the run (keeps the bench's load light)
         collecting = False
 
@@ -137,16 +143,16 @@ def _losses(probe: Probe, config: RunConfig) -> tuple[int, int]:
     return missing_orientations, missing_ticks
 
 
-def _bus_baseline(n: int = 2000) -> np.ndarray:
+def _bus_baseline(n: int = 2000, bus_security: BusSecurity = PLAIN) -> np.ndarray:
     """One-hop latency of a pose-sized message between two processes (s)."""
-    endpoint = bus.free_tcp_endpoint()
+    endpoint = bus.free_tcp_endpoint(protocol="tls" if bus_security.credentials else "tcp")
     context = multiprocessing.get_context("spawn")
     ready = context.Event()
-    echo = context.Process(target=_echo, args=(endpoint, ready), daemon=True)
+    echo = context.Process(target=_echo, args=(endpoint, ready, bus_security), daemon=True)
     latencies = []
     got = threading.Event()
     sent: list[int] = [0]
-    with bus.open_session(listen=[endpoint]) as session:
+    with bus.open_session(listen=[endpoint], security=bus_security) as session:
         def on_echo(sample):
             latencies.append((time.perf_counter_ns() - sent[0]) * 1e-9 / 2)
             got.set()
@@ -169,8 +175,8 @@ def _bus_baseline(n: int = 2000) -> np.ndarray:
     return np.array(latencies)
 
 
-def _echo(endpoint: str, ready) -> None:
-    with bus.open_session(connect=[endpoint]) as session:
+def _echo(endpoint: str, ready, bus_security: BusSecurity = PLAIN) -> None:
+    with bus.open_session(connect=[endpoint], security=bus_security) as session:
         publisher = bus.publisher(session, "margsuit/@bench/pong")
         subscriber = bus.subscriber(session, "margsuit/@bench/ping", lambda s: publisher.put(s.payload.to_bytes()))
         time.sleep(0.5)
@@ -215,8 +221,24 @@ def _percentiles(values) -> tuple[float, float, float]:
     return float(np.percentile(values, 50)), float(np.percentile(values, 99)), float(values.max())
 
 
+@contextlib.contextmanager
+def _transports(tls: bool):
+    """(label, credentials path or None) of each transport to measure: plain TCP, and TLS with ``tls``."""
+    if not tls:
+        yield [("tcp", None)]
+        return
+    with tempfile.TemporaryDirectory(prefix="margsuit-bench-") as folder:
+        server, _ = security.make_credentials(folder)
+        yield [("tcp", None), ("tls", server)]
+
+
 def run_bench(args: argparse.Namespace) -> int:
     """Latency, then capacity (``args``: the bench command's options), printed as it goes."""
+    with _transports(getattr(args, "tls", False)) as transports:
+        return _run_bench(args, transports)
+
+
+def _run_bench(args: argparse.Namespace, transports: list[tuple[str, str | None]]) -> int:
     # The bench's own subscriber is measuring equipment: it runs at real-time priority where
     # permitted (its delays are then not counted as the pipeline's); the stages it starts
     # begin at normal scheduling and take the policy of their run.
@@ -225,11 +247,15 @@ def run_bench(args: argparse.Namespace) -> int:
     policies = ["normal", "realtime"] if default == "realtime" else ["normal"]
     print(f"margsuit bench on {os.cpu_count()} cores, {args.workers} workers, {args.duration:g} s per run; "
           f"bench subscriber at {probe} scheduling")
+    if len(transports) > 1:
+        print("each measurement on plain TCP and on TLS (mutual, with access control), one after the other")
     if args.only == "capacity":
-        return _capacity(args)
-    baseline = _bus_baseline()
-    b50, b99, bmax = _percentiles(baseline)
-    print(f"baseline: bare bus one hop, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
+        return _capacity(args, transports)
+    baselines = {}
+    for label, credentials in transports:
+        baselines[label] = b50, b99, bmax = _percentiles(_bus_baseline(bus_security=security.security_from(credentials)))
+        on = f" ({label})" if len(transports) > 1 else ""
+        print(f"baseline: bare bus one hop{on}, 1.5 kB: p50 {b50:.3f} ms  p99 {b99:.3f} ms  max {bmax:.3f} ms")
     w50, w99, wmax = _percentiles(_sleeper_lateness(min(args.duration, 8.0)))
     print(f"floor: a bare thread ({probe} scheduling) sleeping to 5 ms deadlines wakes late by p50 {w50:.2f} ms  "
           f"p99 {w99:.2f} ms  max {wmax:.2f} ms")
@@ -242,31 +268,43 @@ def run_bench(args: argparse.Namespace) -> int:
     print("  bus: the sample's arrival at the bench's subscriber (its publication as seen on the bus);")
     print("  and the pose's own publication stamp - slot time (no bench subscriber in the path):")
     for policy in policies:
-        config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy)
-        probe = _measure(config, args.duration, samples=True)
-        p50, p99, pmax = _percentiles(probe.pose_latency)
-        q50, q99, qmax = _percentiles(probe.bus_latency)
-        s50, s99, smax = _percentiles(probe.pose_lag)
-        lost_orientation, lost_ticks = _losses(probe, config)
-        print(f"  {policy:8s} stages: slot p50 {p50:.2f} ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ({p99 / b99:.1f}x bus)  max {pmax:.2f}")
-        print(f"  {'':8s}         bus  p50 {q50:.2f} ({q50 / b50:.1f}x bus)  p99 {q99:.2f} ({q99 / b99:.1f}x bus)  max {qmax:.2f}"
-              f"   [target p99 <= 10 ms, zero loss]")
-        print(f"  {'':8s}         pose stamp p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples,"
-              f" {lost_ticks} poses")
+        for label, credentials in transports:
+            b50, b99, _ = baselines[label]
+            config = RunConfig(suits=1, rate_hz=200.0, workers=args.workers, headless=True, calibrate=None, priority=policy,
+                               credentials=credentials)
+            probe = _measure(config, args.duration, samples=True)
+            p50, p99, pmax = _percentiles(probe.pose_latency)
+            q50, q99, qmax = _percentiles(probe.bus_latency)
+            s50, s99, smax = _percentiles(probe.pose_lag)
+            lost_orientation, lost_ticks = _losses(probe, config)
+            if len(transports) > 1:
+                print(f"  {policy} stages on {label}:")
+            print(f"  {policy:8s} stages: slot p50 {p50:.2f} ({p50 / b50:.1f}x bus)  p99 {p99:.2f} ({p99 / b99:.1f}x bus)  max {pmax:.2f}")
+            print(f"  {'':8s}         bus  p50 {q50:.2f} ({q50 / b50:.1f}x bus)  p99 {q99:.2f} ({q99 / b99:.1f}x bus)  max {qmax:.2f}"
+                  f"   [target p99 <= 10 ms, zero loss]")
+            print(f"  {'':8s}         pose stamp p50 {s50:.2f}  p99 {s99:.2f}  max {smax:.2f} | lost {lost_orientation} samples,"
+                  f" {lost_ticks} poses")
 
     if args.only == "latency":
         return 0
-    return _capacity(args)
+    return _capacity(args, transports)
 
 
-def _capacity(args: argparse.Namespace) -> int:
+def _capacity(args: argparse.Namespace, transports: list[tuple[str, str | None]] = (("tcp", None),)) -> int:
+    for label, credentials in transports:
+        _capacity_on(args, label if len(transports) > 1 else "", credentials)
+    return 0
+
+
+def _capacity_on(args: argparse.Namespace, label: str, credentials: str | None) -> None:
     capacity = 0
-    print(f"capacity, 15 sensors x 100 Hz per suit, --priority {args.priority} (auto: real time up to "
+    on = f" on {label}" if label else ""
+    print(f"capacity{on}, 15 sensors x 100 Hz per suit, --priority {args.priority} (auto: real time up to "
           f"{scheduling.LIGHT_LOAD:g} samples/s, normal above):")
     print("  suits  samples/s  lost samples  lost poses  lag p50 ms  lag p99 ms  real time")
     for suits in args.suits:
         config = RunConfig(suits=suits, rate_hz=100.0, workers=args.workers, headless=True, calibrate=None,
-                           priority=args.priority)
+                           priority=args.priority, credentials=credentials)
         probe = _measure(config, args.duration)
         lost_orientation, lost_ticks = _losses(probe, config)
         lag50, lag99, _ = _percentiles(probe.pose_lag)
@@ -275,5 +313,4 @@ def _capacity(args: argparse.Namespace) -> int:
         if not ok:
             break
         capacity = suits
-    print(f"capacity: {capacity} suits at 100 Hz in real time with zero loss on {os.cpu_count()} cores  [target >= 8]")
-    return 0
+    print(f"capacity{on}: {capacity} suits at 100 Hz in real time with zero loss on {os.cpu_count()} cores  [target >= 8]")

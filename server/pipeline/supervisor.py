@@ -189,7 +189,7 @@ def run(config: RunConfig, verbose: bool = False, on_started: Callable[[Pipeline
                 from margsuit.web.viewer import Viewer
 
                 viewer = Viewer(session, config.suit_ids, host=config.host, port=config.port, source_label=config.source,
-                                body_height=config.height_m)
+                                body_height=config.height_m, notice=notice)
                 viewer.__enter__()
                 log.info("viewer on %s", viewer.url)
             log.info("running %d suit(s) from %s at %g Hz with %d workers (%s scheduling)%s; Ctrl-C stops", config.suits,
