@@ -72,14 +72,14 @@ def test_heading_reset_and_calibrate_show_what_the_pose_service_answered(browser
 
 def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(browser, live, tmp_path):
     viewer, test_session, commands = live
-    with RecorderService(test_session):
+    with RecorderService(test_session, record_dir=str(tmp_path)):
         page = open_page(browser, viewer)
         try:
             page.get_by_text("not recording").wait_for(timeout=10_000)
             field = page.get_by_role("textbox").last
-            field.fill(str(tmp_path / "take.mcap"))
+            field.fill("take.mcap")  # a plain name: written in the run's recording folder
             field.press("Enter")
-            wait_until(lambda: viewer._record_path.value == str(tmp_path / "take.mcap"), 5.0, "the file name on the server")
+            wait_until(lambda: viewer._record_path.value == "take.mcap", 5.0, "the file name on the server")
             page.get_by_role("button", name="Start recording", exact=True).dblclick(no_wait_after=True)
             page.get_by_text(f"REC {tmp_path / 'take.mcap'}").wait_for(timeout=10_000)
             time.sleep(1.0)  # a second record_start would have gone out by now
