@@ -51,8 +51,10 @@ class Controls:
         source_label: str,
         countdown_s: float,
         stop: threading.Event,
+        notice: str = "",
     ) -> None:
         self.server = server
+        self.notice = notice
         self.state = state
         self._send = send
         self.suit_names = list(suits)
@@ -70,6 +72,7 @@ class Controls:
 
     def build(self, on_suit: Callable[[str], None], on_axes: Callable[[bool], None], on_frame: Callable[[], None]) -> None:
         gui = self.server.gui
+        self.notice_text = gui.add_markdown(f"**{self.notice}**") if self.notice else None
         self.connection_text = gui.add_markdown("")
 
         with gui.add_folder("Suit"):
