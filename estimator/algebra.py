@@ -180,15 +180,21 @@ def coarse_quaternion(acc, mag, use_mag, matrix):
 # --- small dense matrices -----------------------------------------------------------------------
 
 
+# Each entry is a sum in ascending order of its terms, started from 0.0; the loops run over the
+# output columns innermost, so that the independent entries of a row go side by side (the same
+# bits as one dot product per entry, without its chain of dependent additions).
+
+
 @njit
 def matmul(a, b, out):
     """out = a b."""
     for i in range(a.shape[0]):
         for j in range(b.shape[1]):
-            total = 0.0
-            for p in range(a.shape[1]):
-                total += a[i, p] * b[p, j]
-            out[i, j] = total
+            out[i, j] = 0.0
+        for p in range(a.shape[1]):
+            factor = a[i, p]
+            for j in range(b.shape[1]):
+                out[i, j] += factor * b[p, j]
 
 
 @njit
@@ -196,10 +202,11 @@ def matmul_transposed(a, b, out):
     """out = a b^T."""
     for i in range(a.shape[0]):
         for j in range(b.shape[0]):
-            total = 0.0
-            for p in range(a.shape[1]):
-                total += a[i, p] * b[j, p]
-            out[i, j] = total
+            out[i, j] = 0.0
+        for p in range(a.shape[1]):
+            factor = a[i, p]
+            for j in range(b.shape[0]):
+                out[i, j] += factor * b[j, p]
 
 
 @njit
@@ -207,10 +214,12 @@ def transposed_matmul(a, b, out):
     """out = a^T b."""
     for i in range(a.shape[1]):
         for j in range(b.shape[1]):
-            total = 0.0
-            for p in range(a.shape[0]):
-                total += a[p, i] * b[p, j]
-            out[i, j] = total
+            out[i, j] = 0.0
+    for p in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            factor = a[p, i]
+            for j in range(b.shape[1]):
+                out[i, j] += factor * b[p, j]
 
 
 @njit
@@ -244,12 +253,13 @@ def forward_substitute(lower, b):
                 total -= lower[i, p] * b[p]
             b[i] = total / lower[i, i]
         return
-    for column in range(b.shape[1]):
-        for i in range(n):
-            total = b[i, column]
-            for p in range(i):
-                total -= lower[i, p] * b[p, column]
-            b[i, column] = total / lower[i, i]
+    for i in range(n):
+        for p in range(i):
+            factor = lower[i, p]
+            for column in range(b.shape[1]):
+                b[i, column] -= factor * b[p, column]
+        for column in range(b.shape[1]):
+            b[i, column] /= lower[i, i]
 
 
 @njit

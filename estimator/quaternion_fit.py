@@ -47,16 +47,14 @@ def residual_and_jacobian(q, body, earth, work):
 @njit
 def normal_equations(weights, work):
     """J^T W J and J^T W eps (eq. 23), W = diag(weights[0] x3, weights[1] x3)."""
-    for a in range(4):
-        for b in range(4):
-            total = 0.0
-            for r in range(6):
-                total += (weights[r // 3] * work.jacobian[r, a]) * work.jacobian[r, b]
-            work.normal[a, b] = total
-        total = 0.0
-        for r in range(6):
-            total += (weights[r // 3] * work.jacobian[r, a]) * work.residual[r]
-        work.gradient[a] = total
+    work.normal[:] = 0.0
+    work.gradient[:] = 0.0
+    for r in range(6):
+        for a in range(4):
+            weighted = weights[r // 3] * work.jacobian[r, a]
+            for b in range(4):
+                work.normal[a, b] += weighted * work.jacobian[r, b]
+            work.gradient[a] += weighted * work.residual[r]
 
 
 @njit

@@ -1,14 +1,14 @@
-"""The per-call machinery of the bank: packed state, reused workspaces, per-filter kernels.
+"""The bank around the compiled kernel: rows in order, grouping, indices, restarts, state.
 
-A filter's result must not depend on which filters share its call (batched matmul, vecdot and
-LAPACK run one kernel per filter), nor on a broken neighbour, nor on earlier calls' buffers."""
+A filter's result must not depend on which filters share its call nor on their order (the kernel
+steps one filter at a time, nothing shared), nor on a broken neighbour, nor on earlier calls."""
 
 import numpy as np
 import pytest
 
-from margsuit.estimator import FILTER_NAMES, make_bank
-from margsuit.estimator import smallmatrix as sm
-from margsuit.estimator.marins import CHUNK, PACKED_SIZE, STATE_SIZE, MarinsState
+from margsuit.estimator import BLOCK_ROWS, FILTER_NAMES, MarinsState, estimate_recording, make_bank
+from margsuit.estimator import kernel
+from margsuit.estimator.marins import STATE_SIZE
 
 RATE = 100.0  # Hz
 
@@ -25,7 +25,7 @@ def samples(count: int, n: int, seed: int = 0):
     return rate + rng.normal(0, 0.01, rate.shape), acc + rng.normal(0, 0.05, acc.shape), mag + rng.normal(0, 0.3, mag.shape)
 
 
-@pytest.mark.parametrize("name", ["marins", "marins-paper"])
+@pytest.mark.parametrize("name", FILTER_NAMES)
 def test_forty_filters_in_random_groups_equal_each_filter_alone_bitwise(name):
     n, steps = 40, 40
     gyr, acc, mag = samples(steps, n)
@@ -37,7 +37,43 @@ def test_forty_filters_in_random_groups_equal_each_filter_alone_bitwise(name):
         q, rate, trace = grouped.update(idx, gyr[i, idx], acc[i, idx], mag[i, idx], np.full(len(idx), 1 / RATE), valid)
         for row, j in enumerate(idx):
             q1, rate1, trace1 = alone.update([j], gyr[i, j : j + 1], acc[i, j : j + 1], mag[i, j : j + 1], [1 / RATE], valid[row : row + 1])
-            assert np.array_equal(q1[0], q[row]) and np.array_equal(rate1[0], rate[row]) and trace1[0] == trace[row]
+            # (equal_nan: Newton's Hessian is singular without the field, as in the paper's method)
+            assert np.array_equal(q1[0], q[row], equal_nan=True) and np.array_equal(rate1[0], rate[row], equal_nan=True)
+            assert np.array_equal(trace1, trace[row : row + 1], equal_nan=True)
+
+
+@pytest.mark.parametrize("name", ["marins", "marins-paper"])
+def test_one_call_with_repeated_indices_equals_the_sequence_of_per_tick_calls_bitwise(name):
+    """Many ticks of a suit in one call: rows run in order, a filter's later row sees the state
+    its earlier rows left; with NaN rows, invalid fields and uneven intervals mixed in."""
+    n, ticks = 15, 30
+    gyr, acc, mag = samples(ticks, n, seed=4)
+    rng = np.random.default_rng(5)
+    gyr[rng.random((ticks, n)) < 0.05] = np.nan
+    valid = rng.random((ticks, n)) < 0.9
+    dt = rng.uniform(0.005, 0.02, (ticks, n))
+    per_tick, chunk = make_bank(name, n), make_bank(name, n)
+    expected = [per_tick.update(np.arange(n), gyr[i], acc[i], mag[i], dt[i], valid[i]) for i in range(ticks)]
+    idx = np.tile(np.arange(n), ticks)
+    got = chunk.update(idx, gyr.reshape(-1, 3), acc.reshape(-1, 3), mag.reshape(-1, 3), dt.reshape(-1), valid.reshape(-1))
+    for column, out in enumerate(got):
+        assert np.array_equal(np.concatenate([e[column] for e in expected]), out, equal_nan=True)
+    assert np.array_equal(per_tick.get_state().rows(), chunk.get_state().rows(), equal_nan=True)
+    assert np.isfinite(got[0]).any(axis=1).sum() > 0.9 * len(idx)  # the filters ran
+
+
+def test_indices_outside_the_bank_are_refused_and_change_nothing():
+    gyr, acc, mag = samples(2, 3)
+    bank = make_bank("marins", 3)
+    before = bank.get_state().rows()
+    for bad in ([0, 3], [-1], [1, 2, 7]):
+        with pytest.raises(ValueError, match="outside"):
+            bank.update(np.array(bad), np.zeros((len(bad), 3)), np.tile([0.0, 0.0, 9.81], (len(bad), 1)), None, 0.01, True)
+    with pytest.raises(ValueError, match="outside"):
+        bank.reset([-1])
+    with pytest.raises(ValueError, match="outside"):
+        bank.restart([3])
+    assert np.array_equal(bank.get_state().rows(), before, equal_nan=True) and not bank.state.initialised.any()
 
 
 def test_returned_arrays_are_not_overwritten_by_the_next_call():
@@ -54,8 +90,6 @@ def test_returned_arrays_are_not_overwritten_by_the_next_call():
 
 
 def test_a_broken_filter_does_not_change_its_neighbours():
-    """A covariance that is not positive definite (here NaN) fails LAPACK's Cholesky for the whole
-    stack; that filter is then factorised alone and the others keep their results bitwise."""
     gyr, acc, mag = samples(30, 4)
     healthy, broken = make_bank("marins", 4), make_bank("marins", 4)
     idx = np.arange(4)
@@ -75,32 +109,44 @@ def test_a_broken_filter_does_not_change_its_neighbours():
     assert np.isfinite(q).all()
 
 
-def test_cholesky_whiten_solves_and_isolates_bad_matrices():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(6, STATE_SIZE, STATE_SIZE))
-    a = a @ a.transpose(0, 2, 1) + np.eye(STATE_SIZE)
-    b = rng.normal(size=(6, STATE_SIZE, 8))
-    expected = np.linalg.solve(np.linalg.cholesky(a), b)
-    assert np.allclose(sm.cholesky_whiten(a, b), expected, rtol=0, atol=1e-12)
-    bad = a.copy()
-    bad[1] = -np.eye(STATE_SIZE)  # not positive definite: clamped, finite
-    bad[4, 0, 0] = np.nan
-    with np.errstate(invalid="ignore"):
-        result = sm.cholesky_whiten(bad, b)
-    keep = [0, 2, 3, 5]
-    assert np.array_equal(result[keep], sm.cholesky_whiten(a[keep], b[keep]))
-    assert np.isfinite(result[1]).all() and np.isnan(result[4]).any()
+def test_restart_keeps_the_gyroscope_bias_and_the_field_reset_forgets_them():
+    """restart: the next sample initialises the filter, with what it learnt (the rule after
+    MAX_INTERVAL_S without a sample); reset: a new filter."""
+    count = 400  # 4 s at rest: the bias is averaged after rest_time
+    bias = np.array([0.01, -0.02, 0.015])
+    rng = np.random.default_rng(1)
+    gyr = bias + rng.normal(0, 0.001, (count, 3))
+    acc = np.tile([0.0, 0.0, 9.81], (count, 1)) + rng.normal(0, 0.01, (count, 3))
+    mag = np.tile([0.0, 20.0, -40.0], (count, 1)) + rng.normal(0, 0.1, (count, 3))
+    bank = make_bank("marins", 3)
+    for i in range(count):
+        bank.update([0, 1, 2], np.tile(gyr[i], (3, 1)), np.tile(acc[i], (3, 1)), np.tile(mag[i], (3, 1)), np.full(3, 0.01), np.ones(3, bool))
+    learnt = bank.get_state()
+    assert np.linalg.norm(learnt.gyroscope_bias[0] - bias) < 0.2 * np.linalg.norm(bias)
+    bank.restart([1])
+    bank.reset([2])
+    state = bank.state
+    assert state.initialised[0] and not state.initialised[1] and not state.initialised[2]
+    assert np.array_equal(state.gyroscope_bias[1], learnt.gyroscope_bias[1]) and not state.gyroscope_bias[2].any()
+    assert np.isnan(state.magnetic_norm[2]) and state.magnetic_norm[1] == learnt.magnetic_norm[1]
+    # the gap rule gives the very same filter as restart
+    gapped = make_bank("marins", 1)
+    gapped.set_state(MarinsState.views(learnt.rows()[1:2], learnt.initialised[1:2].copy()))
+    q_restart, rate_restart, _ = bank.update([1], gyr[:1], acc[:1], mag[:1], [0.01], [True])
+    q_gap, rate_gap, _ = gapped.update([0], gyr[:1], acc[:1], mag[:1], [kernel.MAX_INTERVAL_S + 1.0], [True])
+    assert np.array_equal(q_restart, q_gap) and np.array_equal(rate_restart, rate_gap)
+    assert np.allclose(rate_restart[0], gyr[0] - learnt.gyroscope_bias[1], atol=1e-15)  # the bias kept
 
 
 @pytest.mark.parametrize("name", FILTER_NAMES)
-def test_packed_state_round_trips_through_get_and_set(name):
+def test_state_round_trips_through_get_and_set(name):
     gyr, acc, mag = samples(15, 2)
     bank = make_bank(name, 2)
     for i in range(10):
         bank.update([0, 1], gyr[i], acc[i], mag[i], [0.01, 0.01], [True, False])
     state = bank.get_state()
     assert isinstance(state, MarinsState) and state.covariance.shape == (2, STATE_SIZE, STATE_SIZE)
-    assert state.pack().shape == (2, PACKED_SIZE)
+    assert state.initialised.dtype == bool and state.initialised.all()
     copy = make_bank(name, 2)
     copy.set_state(state)
     state.x[:] = 0.0  # the bank holds its own copy
@@ -110,71 +156,43 @@ def test_packed_state_round_trips_through_get_and_set(name):
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
     live = bank.state  # views: writing them writes the bank
     live.skipped_time[0] = 0.5
-    assert bank.get_state().skipped_time[0] == 0.5
+    live.covariance[1, 2, 3] = 7.0
+    assert bank.get_state().skipped_time[0] == 0.5 and bank.get_state().covariance[1, 2, 3] == 7.0
+    with pytest.raises(ValueError, match="filters"):
+        make_bank(name, 3).set_state(state)
 
 
-def test_a_batch_larger_than_a_chunk_equals_small_groups_bitwise():
-    n, steps = 2 * CHUNK + 100, 4  # more than two chunks of filters per call
+def test_a_large_batch_equals_small_groups_bitwise():
+    n, steps = 2000, 4
     gyr, acc, mag = samples(steps, n, seed=5)
     whole, groups = make_bank("marins", n), make_bank("marins", n)
     rng = np.random.default_rng(9)
     for i in range(steps):
         dt = np.full(n, 1 / RATE)
         q, rate, trace = whole.update(np.arange(n), gyr[i], acc[i], mag[i], dt, np.ones(n, bool))
-        order = rng.permutation(n)
-        for group in np.array_split(order, 23):
+        for group in np.array_split(rng.permutation(n), 23):
             q1, rate1, trace1 = groups.update(group, gyr[i, group], acc[i, group], mag[i, group], dt[group], np.ones(len(group), bool))
             assert np.array_equal(q1, q[group]) and np.array_equal(rate1, rate[group]) and np.array_equal(trace1, trace[group])
 
 
-def test_the_public_numpy_fallback_gives_the_same_bits(monkeypatch):
-    """Without numpy's private LAPACK module the public wrappers run the same kernels."""
-    assert sm._lapack is not None  # this numpy has it: the comparison below means something
-    n, steps = 15, 60
-    gyr, acc, mag = samples(steps, n, seed=5)
-    idx = np.arange(n)
-
-    def run():
-        bank = make_bank("marins", n)
-        return [bank.update(idx, gyr[i], acc[i], mag[i], np.full(n, 1 / RATE), np.ones(n, dtype=bool))[0].copy()
-                for i in range(steps)]
-
-    private = run()
-    monkeypatch.setattr(sm, "_lapack", None)
-    public = run()
-    assert all(np.array_equal(a, b) for a, b in zip(private, public))
-    bad = np.stack([np.eye(3), -np.eye(3)])
-    lower = sm.cholesky_lower(bad)
-    assert np.array_equal(lower[0], np.eye(3)) and np.isnan(lower[1]).all()
+def test_inputs_of_any_layout_and_dtype_give_the_same_bits():
+    gyr, acc, mag = samples(5, 4, seed=6)
+    fast, converted = make_bank("marins", 4), make_bank("marins", 4)
+    for i in range(5):
+        a = fast.update(np.arange(4), gyr[i], acc[i], mag[i], np.full(4, 0.01), np.ones(4, bool))
+        # Fortran order, float32-exact values as lists, a scalar dt and flag, int32 indices
+        b = converted.update(np.arange(4, dtype=np.int32), np.asfortranarray(gyr[i]), acc[i].tolist(), mag[i][:, :].T.copy().T, 0.01, True)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
-def test_solve_is_lapacks_solve():
-    """sm.solve is the LAPACK kernel of np.linalg.solve (the same bits), not the elementwise
-    elimination (which a later definition of the same name once shadowed it with)."""
-    rng = np.random.default_rng(4)
-    a = rng.normal(size=(50, 4, 4)) + 4.0 * np.eye(4)
-    b = rng.normal(size=(50, 4, 1))
-    assert np.array_equal(sm.solve(a, b), np.linalg.solve(a, b))
-    assert np.allclose(sm.solve_elimination(a, b), np.linalg.solve(a, b), rtol=0, atol=1e-12)
-
-
-def test_contiguous_slots_step_in_place_and_follow_set_state():
-    """Slots a..b-1 in order are stepped in a view of the packed state (no take/put); after
-    set_state the views are of the new state, and the result equals the take/put path bitwise."""
-    n, steps = 6, 12
-    gyr, acc, mag = samples(steps, n, seed=2)
-    in_place, gathered = make_bank("marins", n), make_bank("marins", n)
-    run = np.arange(1, 5)  # contiguous, in order: the view path
-    shuffled = np.array([2, 1, 4, 3])  # the same filters through take/put
-    order = np.argsort(shuffled)  # rows of ``shuffled`` in the order of ``run``
-    for i in range(steps):
-        if i == 6:  # a new state in both: cached views must not write the old array
-            state = in_place.get_state()
-            state.x[:, 3:] = [1.0, 0.0, 0.0, 0.0]
-            in_place.set_state(state)
-            gathered.set_state(state)
-        a = in_place.update(run, gyr[i, run], acc[i, run], mag[i, run], np.full(4, 1 / RATE), np.ones(4, bool))
-        b = gathered.update(shuffled, gyr[i, shuffled], acc[i, shuffled], mag[i, shuffled], np.full(4, 1 / RATE), np.ones(4, bool))
-        assert all(np.array_equal(x, y[order]) for x, y in zip(a, b))
-    assert np.array_equal(in_place.get_state().pack(), gathered.get_state().pack(), equal_nan=True)  # NaN: field unknown
-    assert np.array_equal(in_place.get_state().x[[0, 5]], MarinsState.empty(2, in_place.params).x)  # untouched slots
+def test_estimate_recording_runs_in_blocks_and_reports_progress():
+    count = BLOCK_ROWS + 1000  # two blocks
+    gyr, acc, mag = (v[:, 0] for v in samples(count, 1, seed=7))
+    time_s = np.arange(count) / RATE
+    done = []
+    result = estimate_recording("marins", time_s, gyr, acc, mag, progress=done.append)
+    assert done == [BLOCK_ROWS, count]
+    bank = make_bank("marins", 1)
+    head = bank.update(np.zeros(2000, dtype=np.intp), gyr[:2000], acc[:2000], mag[:2000], np.diff(time_s[:2000], prepend=0.0), np.ones(2000, bool))
+    assert np.array_equal(result.q[:2000], head[0]) and np.array_equal(result.cov_trace[:2000], head[2])
+    assert np.isfinite(result.q).all()
