@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from margsuit.estimator import quaternion
+from margsuit.estimator import algebra, quaternion
 
 SETTINGS = settings(max_examples=200, deadline=None)
 
@@ -155,3 +155,42 @@ def test_left_and_right_matrices_are_the_product(p, q):
 @given(unit_quaternions)
 def test_to_matrix_unit_equals_to_matrix(q):
     np.testing.assert_allclose(quaternion.to_matrix_unit(q), quaternion.to_matrix(q), atol=1e-12)
+
+
+# The compiled filter's scalar helpers (estimator/algebra.py) are the same algebra: held equal here.
+
+
+@SETTINGS
+@given(raw_quaternions, raw_quaternions)
+def test_kernel_product_conjugate_and_normalize_are_quaternion_py_bitwise(p, q):
+    assert np.array_equal(algebra.multiply(tuple(p), tuple(q)), quaternion.multiply(p, q))
+    assert np.array_equal(algebra.conjugate(tuple(q)), quaternion.conjugate(q))
+    np.testing.assert_allclose(algebra.normalize(tuple(q)), quaternion.normalize(q), rtol=0, atol=1e-15)
+
+
+@SETTINGS
+@given(raw_quaternions, vectors)
+def test_kernel_rotation_matrix_is_the_homogeneous_form_and_rotates_for_unit_q(q, v):
+    matrix = np.empty((3, 3))
+    algebra.rotation_matrix(tuple(q), matrix)
+    np.testing.assert_allclose(matrix, quaternion.to_matrix_unit(q), rtol=0, atol=1e-14)  # any q: q v q*
+    unit = quaternion.normalize(q)
+    algebra.rotation_matrix(tuple(unit), matrix)
+    np.testing.assert_allclose(matrix, quaternion.to_matrix(unit), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(algebra.matrix_vector(matrix, v), quaternion.rotate(unit, v), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(algebra.transposed_matrix_vector(matrix, v), quaternion.rotate(quaternion.conjugate(unit), v), rtol=0, atol=1e-12)
+
+
+@SETTINGS
+@given(rotation_vectors)
+def test_kernel_increment_is_the_exponential_of_the_rotation_vector(rotvec):
+    np.testing.assert_allclose(algebra.exp_half(tuple(rotvec)), quaternion.from_rotation_vector(rotvec), rtol=0, atol=1e-15)
+    tiny = rotvec * 1e-12  # the series branch
+    np.testing.assert_allclose(algebra.exp_half(tuple(tiny)), quaternion.from_rotation_vector(tiny), rtol=0, atol=1e-18)
+
+
+@SETTINGS
+@given(unit_quaternions)
+def test_kernel_matrix_to_quaternion_is_quaternion_py(q):
+    matrix = quaternion.to_matrix(q)
+    np.testing.assert_allclose(algebra.from_matrix(matrix), quaternion.from_matrix(matrix), rtol=0, atol=1e-15)
