@@ -10,9 +10,11 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 
 njit = numba.njit(cache=True, error_model="numpy")  # numpy semantics: x / 0 is inf or NaN, not an exception
+
+# An array view handed to another compiled function costs about 25 ns (its reference count is
+# taken and released atomically): the filter passes whole arrays, row offsets and tuples instead.
 
 
 @njit
@@ -105,8 +107,8 @@ def transposed_matrix_vector(m, v):
 
 
 @njit
-def rotation_jacobian(q, v, out):
-    """d(M(q) v)/dq into out (3, 4), columns d/dw, d/dx, d/dy, d/dz (Marins et al. eq. 22):
+def rotation_jacobian(q, v, out, row):
+    """d(M(q) v)/dq into out[row : row + 3, :4], columns d/dw, d/dx, d/dy, d/dz (Marins et al. eq. 22):
     d/dw = 2 (w v + r x v), d/dr = 2 [(r.v) I + r v^T - v r^T - w [v]x]. Linear in q, so that
     M(q) v = 1/2 J(q, v) q."""
     w = q[0]
@@ -114,19 +116,19 @@ def rotation_jacobian(q, v, out):
     r_cross_v = cross3(r, v)
     r_dot_v = dot3(r, v)
     for i in range(3):
-        out[i, 0] = 2.0 * (w * v[i] + r_cross_v[i])
+        out[row + i, 0] = 2.0 * (w * v[i] + r_cross_v[i])
         for j in range(3):
             entry = r[i] * v[j] - v[i] * r[j]
             if i == j:
                 entry = entry + r_dot_v
-            out[i, 1 + j] = 2.0 * entry
+            out[row + i, 1 + j] = 2.0 * entry
     # - 2 w [v]x, [v]x = [[0, -v3, v2], [v3, 0, -v1], [-v2, v1, 0]]
-    out[0, 2] += 2.0 * w * v[2]
-    out[0, 3] -= 2.0 * w * v[1]
-    out[1, 1] -= 2.0 * w * v[2]
-    out[1, 3] += 2.0 * w * v[0]
-    out[2, 1] += 2.0 * w * v[1]
-    out[2, 2] -= 2.0 * w * v[0]
+    out[row + 0, 2] += 2.0 * w * v[2]
+    out[row + 0, 3] -= 2.0 * w * v[1]
+    out[row + 1, 1] -= 2.0 * w * v[2]
+    out[row + 1, 3] += 2.0 * w * v[0]
+    out[row + 2, 1] += 2.0 * w * v[1]
+    out[row + 2, 2] -= 2.0 * w * v[0]
 
 
 @njit
@@ -275,34 +277,30 @@ def backward_substitute_transposed(lower, b):
 
 
 @njit
-def solve_in_place(a, b):
-    """b <- a^-1 b for a general a (n, n) and a vector b (n,): Gaussian elimination with row
-    pivoting, a overwritten; a pivot below 1e-300 in magnitude is clamped there."""
-    n = a.shape[0]
+def solve_augmented(a, first, n):
+    """x <- A^-1 b for the augmented [A, b] in a[first : first + n, : n + 1], in place (x in
+    column n): Gaussian elimination with row pivoting; a pivot below 1e-300 in magnitude is
+    clamped there."""
     for column in range(n):
         pivot = column
         for row in range(column + 1, n):
-            if abs(a[row, column]) > abs(a[pivot, column]):
+            if abs(a[first + row, column]) > abs(a[first + pivot, column]):
                 pivot = row
         if pivot != column:
-            for j in range(n):
-                a[column, j], a[pivot, j] = a[pivot, j], a[column, j]
-            b[column], b[pivot] = b[pivot], b[column]
-        diagonal = a[column, column]
+            for j in range(n + 1):
+                a[first + column, j], a[first + pivot, j] = a[first + pivot, j], a[first + column, j]
+        diagonal = a[first + column, column]
         if abs(diagonal) <= 1e-300:
             diagonal = 1e-300
         for row in range(column + 1, n):
-            factor = a[row, column] / diagonal
-            for j in range(column, n):
-                a[row, j] -= factor * a[column, j]
-            b[row] -= factor * b[column]
+            factor = a[first + row, column] / diagonal
+            for j in range(column, n + 1):
+                a[first + row, j] -= factor * a[first + column, j]
     for i in range(n - 1, -1, -1):
-        total = b[i]
+        total = a[first + i, n]
         for p in range(i + 1, n):
-            total -= a[i, p] * b[p]
-        diagonal = a[i, i]
+            total -= a[first + i, p] * a[first + p, n]
+        diagonal = a[first + i, i]
         if abs(diagonal) <= 1e-300:
             diagonal = 1e-300
-        b[i] = total / diagonal
-
-
+        a[first + i, n] = total / diagonal

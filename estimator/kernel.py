@@ -20,8 +20,6 @@ fastmath, nothing shared between filters: a filter's bits do not depend on its c
 from __future__ import annotations
 
 import math
-from collections import namedtuple
-
 import numpy as np
 
 from margsuit.estimator import quaternion_fit
@@ -36,6 +34,7 @@ from margsuit.estimator.algebra import (
     forward_substitute,
     matmul,
     matmul_transposed,
+    matrix_vector,
     multiply,
     njit,
     normalize,
@@ -113,37 +112,11 @@ ACCELEROMETER_VARIANCE = 41  # first approach: R of each normalised acceleromete
 MAGNETOMETER_VARIANCE = 42  # first approach: R of each normalised magnetometer component
 COEFFICIENTS = 43
 
-Workspace = namedtuple(
-    "Workspace",
-    ["transition", "product", "predicted", "noisy", "whitened", "updated", "innovation", "body", "earth", "weights", "fitted",
-     "matrix", "inertial_matrix", "fit", "measurement_matrix", "projected", "innovation_matrix", "gain_transposed", "residual"],
-)
-
-
-@njit
-def workspace():
-    """Scratch for one call, reused by every row (nothing in it outlives a step)."""
-    return Workspace(
-        np.zeros((7, 7)),  # F
-        np.empty((7, 7)),  # F P
-        np.empty((7, 7)),  # P-
-        np.empty((7, 7)),  # P- + R, then its Cholesky factor
-        np.empty((7, 7)),  # Y = L^-1 P-
-        np.empty((7, 7)),  # P before symmetrising
-        np.empty(7),  # z - x-, then y = L^-1 (z - x-)
-        np.empty((2, 3)),  # [up, field direction] in the sensor frame
-        np.zeros((2, 3)),  # [up, field] in the earth frame
-        np.empty(2),  # fit weights [gravity, field]
-        np.empty(4),  # the fitted quaternion
-        np.empty((3, 3)),  # M(q-)
-        np.empty((3, 3)),  # M(q_I_S)
-        quaternion_fit.fit_workspace(),
-        np.zeros((9, 7)),  # first approach: H
-        np.empty((9, 7)),  # H P-
-        np.empty((9, 9)),  # H P- H^T + R, then its Cholesky factor
-        np.empty((9, 7)),  # K^T
-        np.empty(9),  # z - h(x-)
-    )
+# scratch of a call (made once per call in update_rows, reused by every row; nothing in it
+# outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
+# Y = L^-1 P-, P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
+# (9 x 7), H P- H^T + R, K^T (9 x 7), a rotation Jacobian (3 x 4).
+TRANSITION, PRODUCT, PREDICTED, NOISY, WHITENED, UPDATED = range(6)
 
 
 @njit
@@ -152,40 +125,41 @@ def fading(dt, rate):
     return -math.expm1(dt * rate)
 
 
-@njit
-def covariance_of(s):
-    return s[COVARIANCE : COVARIANCE + 49].reshape((7, 7))
+# P is read and written in place as s[COVARIANCE + STATE_SIZE * i + j] (a view of it handed around
+# would cost its reference count at every call)
 
 
 # --- the steps ------------------------------------------------------------------------------------
 
 
 @njit
-def initialise(s, c, gyr, acc, mag, mag_usable, w):
+def initialise(s, c, gyr, acc, mag, mag_usable, body, earth, weights, fitted, matrix, fit_work):
     """First sample: the quaternion fit of that sample (eqs. 20-23) from a closed-form start;
     P0 diagonal; the filter's history (low-passes, rest) starts here."""
     acc_norm = math.sqrt(dot3(acc, acc))
     mag_norm = math.sqrt(dot3(mag, mag))
+    up = (acc[0] / acc_norm, acc[1] / acc_norm, acc[2] / acc_norm)
+    field = (mag[0] / mag_norm, mag[1] / mag_norm, mag[2] / mag_norm) if mag_usable else (0.0, 0.0, 0.0)
     for j in range(3):
-        w.body[0, j] = acc[j] / acc_norm
-        w.body[1, j] = mag[j] / mag_norm if mag_usable else 0.0
+        body[0, j] = up[j]
+        body[1, j] = field[j]
     if c[ESTIMATE_MAGNETIC_REFERENCE] and mag_usable:
-        s[MAGNETIC_DIP] = math.asin(min(max(-dot3(w.body[0], w.body[1]), -1.0), 1.0))
+        s[MAGNETIC_DIP] = math.asin(min(max(-dot3(up, field), -1.0), 1.0))
         s[MAGNETIC_NORM] = mag_norm
         s[MAGNETIC_REFERENCE_AGE] = 0.0
-    start = coarse_quaternion(acc, mag, mag_usable, w.matrix)
-    fit_measurement(s, c, start, mag_usable, int(c[INITIAL_FIT_ITERATIONS]), w)
-    covariance = covariance_of(s)
-    covariance[:] = 0.0
-    for i in range(7):
-        covariance[i, i] = c[INITIAL_RATE_VARIANCE] if i < 3 else c[INITIAL_QUATERNION_VARIANCE]
-    q = (w.fitted[0], w.fitted[1], w.fitted[2], w.fitted[3])
-    rotation_matrix(q, w.matrix)
+    start = coarse_quaternion(acc, mag, mag_usable, matrix)
+    fit_measurement(s, c, start, mag_usable, int(c[INITIAL_FIT_ITERATIONS]), body, earth, weights, fitted, fit_work)
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            s[COVARIANCE + STATE_SIZE * i + j] = 0.0
+        s[COVARIANCE + STATE_SIZE * i + i] = c[INITIAL_RATE_VARIANCE] if i < 3 else c[INITIAL_QUATERNION_VARIANCE]
+    q = (fitted[0], fitted[1], fitted[2], fitted[3])
+    rotation_matrix(q, matrix)
     for j in range(3):
         s[RATE + j] = gyr[j] - s[GYROSCOPE_BIAS + j]
         s[GYROSCOPE_LOWPASS + j] = gyr[j]
         s[ACCELEROMETER_LOWPASS + j] = acc[j]
-        s[ACCELEROMETER_INERTIAL_LOWPASS + j] = w.matrix[j, 0] * acc[0] + w.matrix[j, 1] * acc[1] + w.matrix[j, 2] * acc[2]
+        s[ACCELEROMETER_INERTIAL_LOWPASS + j] = matrix[j, 0] * acc[0] + matrix[j, 1] * acc[1] + matrix[j, 2] * acc[2]
     for a in range(4):
         s[QUATERNION + a] = q[a]
         s[GYROSCOPE_ORIENTATION + a] = q[a]
@@ -203,16 +177,16 @@ def increment_of(rotation, exact):
 
 
 @njit
-def predict(s, c, dt, corrected, w):
+def predict(s, c, dt, corrected, matrices):
     """x- = f(x), P- = F P F^T + Q (eqs. 9-15, discretised for the measured interval dt) into the
-    row (x) and w.predicted (P-); with the low-pass, the gyro's own q_I_S is integrated too."""
+    row (x) and matrices[PREDICTED] (P-); with the low-pass, the gyro's own q_I_S is integrated too."""
     decay = 1.0 - fading(dt, c[RATE_DECAY])  # Gauss-Markov rates: omega_k+1 = e^(-dt/tau) omega_k
     rate = (s[RATE], s[RATE + 1], s[RATE + 2])
     q = (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3])
     increment = increment_of((rate[0] * dt, rate[1] * dt, rate[2] * dt), c[EXACT_INTEGRATION])
     # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]]: dn+/domega = dt/2 n * [0, e_j],
     # dn+/dn = R(increment) (column b: e_b * increment)
-    transition = w.transition
+    transition = matrices[TRANSITION]
     half_dt_q = (0.5 * dt * q[0], 0.5 * dt * q[1], 0.5 * dt * q[2], 0.5 * dt * q[3])
     for j in range(3):
         transition[j, j] = decay
@@ -234,10 +208,23 @@ def predict(s, c, dt, corrected, w):
         q_inertial = normalize(multiply(q_inertial, gyro_increment))
         for a in range(4):
             s[GYROSCOPE_ORIENTATION + a] = q_inertial[a]
-    # P- = F P F^T + Q
-    predicted = w.predicted
-    matmul(transition, covariance_of(s), w.product)
-    matmul_transposed(w.product, transition, predicted)
+    # P- = F P F^T + Q (the loops sized STATE_SIZE, a constant: unrolled by the compiler)
+    product = matrices[PRODUCT]
+    predicted = matrices[PREDICTED]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            product[i, j] = 0.0
+        for p in range(STATE_SIZE):
+            factor = transition[i, p]
+            for j in range(STATE_SIZE):
+                product[i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            predicted[i, j] = 0.0
+        for p in range(STATE_SIZE):
+            factor = product[i, p]
+            for j in range(STATE_SIZE):
+                predicted[i, j] += factor * transition[j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     for j in range(3):
         predicted[j, j] += rate_variance
@@ -325,23 +312,26 @@ def update_magnetic_reference(s, c, vertical_row, acc_norm, field_direction, fie
 
 
 @njit
-def fit_measurement(s, c, start, mag_usable, iterations, w):
-    """w.fitted <- the fit of w.body onto gravity and the reference field (eqs. 20-23 or 24-26)."""
-    w.earth[0, 2] = 1.0  # up (ENU)
-    w.earth[1, 0] = 0.0  # magnetic north, dipping: [0, cos dip, -sin dip]
-    w.earth[1, 1] = math.cos(s[MAGNETIC_DIP])
-    w.earth[1, 2] = -math.sin(s[MAGNETIC_DIP])
-    w.weights[0] = 1.0
-    w.weights[1] = c[MAGNETOMETER_WEIGHT] if mag_usable else 0.0
-    quaternion_fit.fit(w.fitted, start, w.body, w.earth, w.weights, iterations, c[NEWTON] != 0.0, w.fit)
+def fit_measurement(s, c, start, mag_usable, iterations, body, earth, weights, fitted, fit_work):
+    """fitted <- the fit of body [up, field direction] onto gravity and the reference field
+    (eqs. 20-23 or 24-26)."""
+    earth[0, 0] = 0.0  # up (ENU)
+    earth[0, 1] = 0.0
+    earth[0, 2] = 1.0
+    earth[1, 0] = 0.0  # magnetic north, dipping: [0, cos dip, -sin dip]
+    earth[1, 1] = math.cos(s[MAGNETIC_DIP])
+    earth[1, 2] = -math.sin(s[MAGNETIC_DIP])
+    weights[0] = 1.0
+    weights[1] = c[MAGNETOMETER_WEIGHT] if mag_usable else 0.0
+    quaternion_fit.fit(fitted, start, body, earth, weights, iterations, c[NEWTON] != 0.0, fit_work)
 
 
 @njit
-def add_measurement_noise(c, q, acc_norm, mag_usable, w):
-    """w.noisy <- P- + R. R: the gyroscope block, then the fitted quaternion's block: isotropic
+def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
+    """P- + R into matrices[NOISY]. R: the gyroscope block, then the fitted quaternion's block: isotropic
     (the paper), or in earth-frame inclination/heading directions with adaptive deviations."""
-    noisy = w.noisy
-    noisy[:] = w.predicted
+    noisy = matrices[NOISY]
+    noisy[:] = matrices[PREDICTED]
     for j in range(3):
         noisy[j, j] += c[GYROSCOPE_VARIANCE]
     heading_direction = multiply((0.0, 0.0, 0.0, 1.0), q)  # e_z * q: dq of a turn about up, dq = 1/2 Xi delta
@@ -374,54 +364,84 @@ def add_measurement_noise(c, q, acc_norm, mag_usable, w):
 
 
 @njit
-def update(s, measured, w):
+def update(s, measured, innovation, matrices):
     """H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P-, with L L^T = S,
     Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y (symmetrised)."""
-    for i in range(7):
-        w.innovation[i] = measured[i] - s[RATE + i]
-    cholesky_lower(w.noisy)
-    w.whitened[:] = w.predicted
-    forward_substitute(w.noisy, w.whitened)
-    forward_substitute(w.noisy, w.innovation)
-    for b in range(7):
+    predicted, lower, whitened, product, updated = matrices[PREDICTED], matrices[NOISY], matrices[WHITENED], matrices[PRODUCT], matrices[UPDATED]
+    for i in range(STATE_SIZE):
+        innovation[i] = measured[i] - s[RATE + i]
+    # L L^T = S in place (lower triangle); a pivot below 1e-300 is clamped there (NaN stays NaN)
+    for j in range(STATE_SIZE):
+        pivot = lower[j, j]
+        for p in range(j):
+            pivot -= lower[j, p] * lower[j, p]
+        root = math.sqrt(pivot if not pivot < 1e-300 else 1e-300)
+        lower[j, j] = root
+        for i in range(j + 1, STATE_SIZE):
+            total = lower[i, j]
+            for p in range(j):
+                total -= lower[i, p] * lower[j, p]
+            lower[i, j] = total / root
+    # Y = L^-1 P-, y = L^-1 (z - x-) by forward substitution
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            whitened[i, j] = predicted[i, j]
+        total = innovation[i]
+        for p in range(i):
+            factor = lower[i, p]
+            for j in range(STATE_SIZE):
+                whitened[i, j] -= factor * whitened[p, j]
+            total -= factor * innovation[p]
+        for j in range(STATE_SIZE):
+            whitened[i, j] /= lower[i, i]
+        innovation[i] = total / lower[i, i]
+    # x = x- + Y^T y, q normalised
+    for b in range(STATE_SIZE):
         total = 0.0
-        for r in range(7):
-            total += w.innovation[r] * w.whitened[r, b]
+        for r in range(STATE_SIZE):
+            total += innovation[r] * whitened[r, b]
         s[RATE + b] += total
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
         s[QUATERNION + a] = q[a]
-    transposed_matmul(w.whitened, w.whitened, w.product)  # Y^T Y
-    covariance = covariance_of(s)
-    for i in range(7):
-        for j in range(7):
-            w.updated[i, j] = w.predicted[i, j] - w.product[i, j]
-    for i in range(7):
-        for j in range(7):
-            covariance[i, j] = (w.updated[i, j] + w.updated[j, i]) * 0.5
+    # P = P- - Y^T Y, symmetrised
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            product[i, j] = 0.0
+    for p in range(STATE_SIZE):
+        for i in range(STATE_SIZE):
+            factor = whitened[p, i]
+            for j in range(STATE_SIZE):
+                product[i, j] += factor * whitened[p, j]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            updated[i, j] = predicted[i, j] - product[i, j]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            s[COVARIANCE + STATE_SIZE * i + j] = (updated[i, j] + updated[j, i]) * 0.5
 
 
 @njit
-def track(s, c, gyr, acc, mag, dt, mag_usable, measured, w):
+def track(s, c, gyr, acc, mag, dt, mag_usable, measured, innovation, matrices, body, earth, weights, fitted, matrix, inertial_matrix, fit_work):
     """One tracking step of the second approach: bias, prediction (eqs. 9-15), the vectors to
     fit, the field reference, fit (eqs. 20-23), update with H = I."""
     at_rest = update_gyroscope_bias(s, c, gyr, acc, dt) if c[GYROSCOPE_BIAS_ON] else False
     gap = dt > c[GAP_TIME]
     for j in range(3):
         measured[j] = gyr[j] - s[GYROSCOPE_BIAS + j]  # the rate measurement
-    predict(s, c, dt, measured, w)
+    predict(s, c, dt, measured, matrices)
     q_predicted = (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3])
 
     # the vectors to fit: accelerometer (low-passed in frame I) and magnetometer
     if c[ACCELERATION_LOWPASS] or c[ESTIMATE_MAGNETIC_REFERENCE]:
-        rotation_matrix(q_predicted, w.matrix)
+        rotation_matrix(q_predicted, matrix)
     if c[ACCELERATION_LOWPASS]:
         # linear acceleration averages out in a non-rotating frame (velocity stays bounded):
         # low-pass the specific force in frame I of the gyro alone (not moved by the corrections,
         # so a constant error stays visible), then look at it from the sensor now
         q_inertial = (s[GYROSCOPE_ORIENTATION], s[GYROSCOPE_ORIENTATION + 1], s[GYROSCOPE_ORIENTATION + 2], s[GYROSCOPE_ORIENTATION + 3])
-        rotation_matrix(q_inertial, w.inertial_matrix)
-        m = w.inertial_matrix
+        rotation_matrix(q_inertial, inertial_matrix)
+        m = inertial_matrix
         alpha = fading(dt, c[LOWPASS_RATE])
         for j in range(3):
             acc_inertial = m[j, 0] * acc[0] + m[j, 1] * acc[1] + m[j, 2] * acc[2]
@@ -429,30 +449,32 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, w):
             s[lowpass] = acc_inertial if gap else s[lowpass] + alpha * (acc_inertial - s[lowpass])  # stale after a gap
         inertial = (s[ACCELEROMETER_INERTIAL_LOWPASS], s[ACCELEROMETER_INERTIAL_LOWPASS + 1], s[ACCELEROMETER_INERTIAL_LOWPASS + 2])
         for j in range(3):
-            w.body[0, j] = m[0, j] * inertial[0] + m[1, j] * inertial[1] + m[2, j] * inertial[2]
+            body[0, j] = m[0, j] * inertial[0] + m[1, j] * inertial[1] + m[2, j] * inertial[2]
     else:
         for j in range(3):
-            w.body[0, j] = acc[j]
+            body[0, j] = acc[j]
     for j in range(3):
-        w.body[1, j] = mag[j] if mag_usable else (1.0 if j == 2 else 0.0)  # finite, weighs nothing
-    acc_norm = math.sqrt(dot3(w.body[0], w.body[0]))
-    field_norm = math.sqrt(dot3(w.body[1], w.body[1]))
+        body[1, j] = mag[j] if mag_usable else (1.0 if j == 2 else 0.0)  # finite, weighs nothing
+    acc_norm = math.sqrt(body[0, 0] * body[0, 0] + body[0, 1] * body[0, 1] + body[0, 2] * body[0, 2])
+    field_norm = math.sqrt(body[1, 0] * body[1, 0] + body[1, 1] * body[1, 1] + body[1, 2] * body[1, 2])
     for j in range(3):
-        w.body[0, j] /= acc_norm
-        w.body[1, j] /= field_norm
+        body[0, j] /= acc_norm
+        body[1, j] /= field_norm
     if c[ESTIMATE_MAGNETIC_REFERENCE]:
-        mag_usable = update_magnetic_reference(s, c, w.matrix[2], acc_norm, w.body[1], field_norm, mag_usable, dt, gap, at_rest)
+        vertical_row = (matrix[2, 0], matrix[2, 1], matrix[2, 2])
+        field_direction = (body[1, 0], body[1, 1], body[1, 2])
+        mag_usable = update_magnetic_reference(s, c, vertical_row, acc_norm, field_direction, field_norm, mag_usable, dt, gap, at_rest)
 
     # the measured quaternion: the fit from the prediction (about one step while tracking); after
     # a gap the prediction may be far off: fit as on a first sample (from the closed form with a
     # field, from the prediction's heading without)
     if gap:
-        start = coarse_quaternion(acc, mag, True, w.inertial_matrix) if mag_usable else q_predicted
-        fit_measurement(s, c, start, mag_usable, int(c[INITIAL_FIT_ITERATIONS]), w)
+        start = coarse_quaternion(acc, mag, True, inertial_matrix) if mag_usable else q_predicted
+        fit_measurement(s, c, start, mag_usable, int(c[INITIAL_FIT_ITERATIONS]), body, earth, weights, fitted, fit_work)
     else:
-        fit_measurement(s, c, q_predicted, mag_usable, int(c[FIT_ITERATIONS]), w)
-    fitted = (w.fitted[0], w.fitted[1], w.fitted[2], w.fitted[3])
-    alignment = dot4(fitted, q_predicted)
+        fit_measurement(s, c, q_predicted, mag_usable, int(c[FIT_ITERATIONS]), body, earth, weights, fitted, fit_work)
+    q_fitted = (fitted[0], fitted[1], fitted[2], fitted[3])
+    alignment = dot4(q_fitted, q_predicted)
     scale = 1.0
     if c[TANGENT_INNOVATION]:
         # the additive update moves q- in its tangent plane: the point there that normalises to
@@ -464,67 +486,67 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, w):
     elif c[KEEP_HEMISPHERE] and alignment < 0.0:
         scale = -1.0
     for a in range(4):
-        measured[3 + a] = fitted[a] / scale if c[TANGENT_INNOVATION] else fitted[a] * scale
+        measured[3 + a] = q_fitted[a] / scale if c[TANGENT_INNOVATION] else q_fitted[a] * scale
 
-    add_measurement_noise(c, q_predicted, acc_norm, mag_usable, w)
-    update(s, measured, w)
+    add_measurement_noise(c, q_predicted, acc_norm, mag_usable, matrices)
+    update(s, measured, innovation, matrices)
 
 
 @njit
-def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, w):
+def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, matrices, matrix, first, residual):
     """The paper's first approach: the measurement [gyro, acc, mag] normalised, 9 outputs with
     the nonlinear h(x) = [omega, M(q)^T g_E, M(q)^T m_E] (eqs. 16-19)."""
-    predict(s, c, dt, gyr, w)
+    predict(s, c, dt, gyr, matrices)
+    predicted, product, updated = matrices[PREDICTED], matrices[PRODUCT], matrices[UPDATED]
+    h, projected, innovation_matrix, gain_transposed = first[0, :, :7], first[1, :, :7], first[2], first[3, :, :7]
+    jacobian = first[4]
     q_conjugate = conjugate((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
+    rotation_matrix(q_conjugate, matrix)  # M(q)^T
     acc_norm = math.sqrt(dot3(acc, acc))
     mag_norm = math.sqrt(dot3(mag, mag))
     dip = s[MAGNETIC_DIP]
-    h = w.measurement_matrix
+    h[:] = 0.0
     for j in range(3):
         h[j, j] = 1.0
-        w.residual[j] = gyr[j] - s[RATE + j]
+        residual[j] = gyr[j] - s[RATE + j]  # z - h(x-)
     for m in range(2):
         earth = (0.0, 0.0, 1.0) if m == 0 else (0.0, math.cos(dip), -math.sin(dip))
-        block = w.fit.basis_jacobian
-        rotation_jacobian(q_conjugate, earth, block)  # d(M(q*) y_E)/dq*, and dq*/dq = diag(1, -1, -1, -1)
-        rotation_matrix(q_conjugate, w.matrix)
+        rotation_jacobian(q_conjugate, earth, jacobian, 0)  # d(M(q*) y_E)/dq*, and dq*/dq = diag(1, -1, -1, -1)
+        expected = matrix_vector(matrix, earth)  # M(q*) y_E = M(q)^T y_E
         for i in range(3):
             for a in range(4):
-                h[3 + 3 * m + i, 3 + a] = block[i, a] if a == 0 else -block[i, a]
+                h[3 + 3 * m + i, 3 + a] = jacobian[i, a] if a == 0 else -jacobian[i, a]
             measured = acc[i] / acc_norm if m == 0 else (mag[i] / mag_norm if mag_usable else 0.0)
-            predicted = w.matrix[i, 0] * earth[0] + w.matrix[i, 1] * earth[1] + w.matrix[i, 2] * earth[2]
-            w.residual[3 + 3 * m + i] = measured - predicted
-    # S = H P H^T + R; K = P H^T S^-1; x = x- + K (z - h(x-)); P = P- - K H P-
-    matmul(h, w.predicted, w.projected)  # H P-
-    matmul_transposed(w.projected, h, w.innovation_matrix)
+            residual[3 + 3 * m + i] = measured - expected[i]
+    # S = H P- H^T + R; K = P- H^T S^-1; x = x- + K (z - h(x-)); P = P- - K H P-
+    matmul(h, predicted, projected)  # H P-
+    matmul_transposed(projected, h, innovation_matrix)
     for i in range(9):
         if i < 3:
-            w.innovation_matrix[i, i] += c[GYROSCOPE_VARIANCE]
+            innovation_matrix[i, i] += c[GYROSCOPE_VARIANCE]
         elif i < 6:
-            w.innovation_matrix[i, i] += c[ACCELEROMETER_VARIANCE]
+            innovation_matrix[i, i] += c[ACCELEROMETER_VARIANCE]
         else:
-            w.innovation_matrix[i, i] += c[MAGNETOMETER_VARIANCE] if mag_usable else LARGE_DEVIATION**2
-    cholesky_lower(w.innovation_matrix)
-    gain_transposed = w.gain_transposed  # S^-1 H P- = K^T
-    gain_transposed[:] = w.projected
-    forward_substitute(w.innovation_matrix, gain_transposed)
-    backward_substitute_transposed(w.innovation_matrix, gain_transposed)
-    for i in range(7):
+            innovation_matrix[i, i] += c[MAGNETOMETER_VARIANCE] if mag_usable else LARGE_DEVIATION**2
+    cholesky_lower(innovation_matrix)
+    gain_transposed[:] = projected  # S^-1 H P- = K^T
+    forward_substitute(innovation_matrix, gain_transposed)
+    backward_substitute_transposed(innovation_matrix, gain_transposed)
+    for i in range(STATE_SIZE):
         total = 0.0
         for r in range(9):
-            total += gain_transposed[r, i] * w.residual[r]
+            total += gain_transposed[r, i] * residual[r]
         s[RATE + i] += total
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
         s[QUATERNION + a] = q[a]
-    transposed_matmul(gain_transposed, w.projected, w.product)  # K H P-
-    for i in range(7):
-        for j in range(7):
-            w.updated[i, j] = w.predicted[i, j] - w.product[i, j]
-    covariance = covariance_of(s)
-    for i in range(7):
-        for j in range(7):
-            covariance[i, j] = (w.updated[i, j] + w.updated[j, i]) * 0.5
+    transposed_matmul(gain_transposed, projected, product)  # K H P-
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            updated[i, j] = predicted[i, j] - product[i, j]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            s[COVARIANCE + STATE_SIZE * i + j] = (updated[i, j] + updated[j, i]) * 0.5
 
 
 @njit
@@ -545,15 +567,27 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
     bad = check_indices(idx, state.shape[0])
     if bad >= 0:
         return bad
-    w = workspace()
-    measured = np.empty(7)  # z = [gyro - bias, fitted quaternion]
+    matrices = np.zeros((6, STATE_SIZE, STATE_SIZE))
+    first = np.zeros((5, 9, 9))
+    fit_work = quaternion_fit.fit_workspace()
+    measured = np.empty(STATE_SIZE)  # z = [gyro - bias, fitted quaternion]
+    innovation = np.empty(STATE_SIZE)  # z - x-, then y = L^-1 (z - x-)
+    residual = np.empty(9)  # the first approach's z - h(x-)
+    body = np.empty((2, 3))  # [up, field direction] in the sensor frame
+    earth = np.zeros((2, 3))  # [up, field direction] in the earth frame
+    weights = np.empty(2)  # of the fit: [gravity, field]
+    fitted = np.empty(4)  # the fitted quaternion
+    matrix = np.empty((3, 3))  # M(q-)
+    inertial_matrix = np.empty((3, 3))  # M(q_I_S)
     for j in range(idx.shape[0]):
         i = idx[j]
         s = state[i]
         interval = dt[j]
         if not (interval > 0.0 and interval < math.inf):  # NaN, inf and negative intervals count 0
             interval = 0.0
-        g, a, m = gyr[j], acc[j], mag[j]
+        g = (gyr[j, 0], gyr[j, 1], gyr[j, 2])
+        a = (acc[j, 0], acc[j, 1], acc[j, 2])
+        m = (mag[j, 0], mag[j, 1], mag[j, 2])
         acc_square = dot3(a, a)
         mag_square = dot3(m, m)
         usable = math.isfinite(dot3(g, g)) and math.isfinite(acc_square) and acc_square > 1e-18
@@ -574,15 +608,15 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
             trace_out[j] = math.nan
             continue
         if not initialised[i]:
-            initialise(s, c, g, a, m, mag_usable, w)
+            initialise(s, c, g, a, m, mag_usable, body, earth, weights, fitted, matrix, fit_work)
             initialised[i] = True
         else:
             interval += s[SKIPPED_TIME]
             s[SKIPPED_TIME] = 0.0
             if c[FIRST_APPROACH]:
-                first_approach_step(s, c, g, a, m, interval, mag_usable, w)
+                first_approach_step(s, c, g, a, m, interval, mag_usable, matrices, matrix, first, residual)
             else:
-                track(s, c, g, a, m, interval, mag_usable, measured, w)
+                track(s, c, g, a, m, interval, mag_usable, measured, innovation, matrices, body, earth, weights, fitted, matrix, inertial_matrix, fit_work)
         for k in range(4):
             q_out[j, k] = s[QUATERNION + k]
         for k in range(3):

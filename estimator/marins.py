@@ -9,7 +9,6 @@ paper's first approach (9 outputs, eqs. 16-19), kept as a cost reference.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np

@@ -13,48 +13,46 @@ Shapes of one problem: q (4,) wxyz, body and earth (2, 3) [gravity, field], weig
 
 from __future__ import annotations
 
-from collections import namedtuple
-
 import numpy as np
 
 from margsuit.estimator import quaternion as quat
-from margsuit.estimator.algebra import njit, normalize, rotation_jacobian, solve_in_place
+from margsuit.estimator.algebra import njit, normalize, rotation_jacobian, solve_augmented
 
 GAUSS_NEWTON_PRIOR = 1e-6  # mu: weight of |q - start|^2, keeps heading where it started without a field
 
-FitWorkspace = namedtuple("FitWorkspace", ["jacobian", "residual", "normal", "gradient", "basis_jacobian"])
 
 
 @njit
 def fit_workspace():
-    """Scratch of one fit: J (6, 4), eps (6,), J^T W J (4, 4), J^T W eps (4,), a basis J (3, 4)."""
-    return FitWorkspace(np.empty((6, 4)), np.empty(6), np.empty((4, 4)), np.empty(4), np.empty((3, 4)))
+    """Scratch of one fit (16, 5): J in rows 0-5 with eps beside it in column 4 (eq. 20-22),
+    J^T W J in rows 6-9 with J^T W eps beside it, a basis quaternion's J in rows 10-12."""
+    return np.empty((16, 5))
 
 
 @njit
 def residual_and_jacobian(q, body, earth, work):
-    """eps = y_E - M(q) y_S (eq. 20) and J = d(M(q) y_S)/dq = -d eps/dq (eq. 22), both vectors stacked."""
+    """[J, eps] into work rows 0-5: eps = y_E - M(q) y_S (eq. 20) and J = d(M(q) y_S)/dq =
+    -d eps/dq (eq. 22), gravity then field."""
     for m in range(2):
-        block = work.jacobian[3 * m : 3 * m + 3]
-        rotation_jacobian(q, body[m], block)
+        rotation_jacobian(q, (body[m, 0], body[m, 1], body[m, 2]), work, 3 * m)
         for i in range(3):
             rotated = 0.0  # M(q) y = 1/2 J q
             for a in range(4):
-                rotated += block[i, a] * q[a]
-            work.residual[3 * m + i] = earth[m, i] - 0.5 * rotated
+                rotated += work[3 * m + i, a] * q[a]
+            work[3 * m + i, 4] = earth[m, i] - 0.5 * rotated
 
 
 @njit
 def normal_equations(weights, work):
-    """J^T W J and J^T W eps (eq. 23), W = diag(weights[0] x3, weights[1] x3)."""
-    work.normal[:] = 0.0
-    work.gradient[:] = 0.0
+    """[J^T W J, J^T W eps] (eq. 23) into work rows 6-9, W = diag(weights[0] x3, weights[1] x3)."""
+    for a in range(4):
+        for b in range(5):
+            work[6 + a, b] = 0.0
     for r in range(6):
         for a in range(4):
-            weighted = weights[r // 3] * work.jacobian[r, a]
-            for b in range(4):
-                work.normal[a, b] += weighted * work.jacobian[r, b]
-            work.gradient[a] += weighted * work.residual[r]
+            weighted = weights[r // 3] * work[r, a]
+            for b in range(5):
+                work[6 + a, b] += weighted * work[r, b]
 
 
 @njit
@@ -66,11 +64,11 @@ def gauss_newton_step(q, start, body, earth, weights, work):
     residual_and_jacobian(q, body, earth, work)
     normal_equations(weights, work)
     for a in range(4):
-        work.normal[a, a] += GAUSS_NEWTON_PRIOR
-        work.gradient[a] -= GAUSS_NEWTON_PRIOR * (q[a] - start[a])
-    solve_in_place(work.normal, work.gradient)
+        work[6 + a, a] += GAUSS_NEWTON_PRIOR
+        work[6 + a, 4] -= GAUSS_NEWTON_PRIOR * (q[a] - start[a])
+    solve_augmented(work, 6, 4)
     for a in range(4):
-        q[a] += work.gradient[a]
+        q[a] += work[6 + a, 4]
 
 
 @njit
@@ -84,12 +82,12 @@ def newton_step(q, body, earth, weights, work):
     for m in range(2):
         for b in range(4):
             basis = (1.0 if b == 0 else 0.0, 1.0 if b == 1 else 0.0, 1.0 if b == 2 else 0.0, 1.0 if b == 3 else 0.0)
-            rotation_jacobian(basis, body[m], work.basis_jacobian)
+            rotation_jacobian(basis, (body[m, 0], body[m, 1], body[m, 2]), work, 10)
             for i in range(3):
                 for a in range(4):
-                    work.normal[a, b] -= (weights[m] * work.residual[3 * m + i]) * work.basis_jacobian[i, a]
-    solve_in_place(work.normal, work.gradient)
-    stepped = normalize((q[0] + work.gradient[0], q[1] + work.gradient[1], q[2] + work.gradient[2], q[3] + work.gradient[3]))
+                    work[6 + a, b] -= (weights[m] * work[3 * m + i, 4]) * work[10 + i, a]
+    solve_augmented(work, 6, 4)
+    stepped = normalize((q[0] + work[6, 4], q[1] + work[7, 4], q[2] + work[8, 4], q[3] + work[9, 4]))
     for a in range(4):
         q[a] = stepped[a]
 

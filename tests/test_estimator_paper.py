@@ -27,7 +27,7 @@ def field_earth(dip):
 
 def jacobian(q, v):
     out = np.empty((3, 4))
-    rotation_jacobian((q[0], q[1], q[2], q[3]), v, out)
+    rotation_jacobian((q[0], q[1], q[2], q[3]), (v[0], v[1], v[2]), out, 0)
     return out
 
 
