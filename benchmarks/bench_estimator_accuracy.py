@@ -6,7 +6,10 @@ heading 2 atan|e_z / e_w|, inclination 2 acos sqrt(e_w^2 + e_z^2); RMSE in degre
 movement samples, per trial, then the mean over trials. Every filter must output q_E_S in ENU
 with magnetic north itself; each peer's documented convention is converted once, below.
 
-    python benchmarks/bench_estimator_accuracy.py [--filters marins,vqf] [--ablation]
+    python benchmarks/bench_estimator_accuracy.py [--filters marins,vqf] [--ablation] [--reference]
+
+``--reference`` also runs the numpy reference of the paper's filter (estimator/reference.py) over
+every full trial and prints its largest difference from the compiled ``marins-paper``.
 """
 
 from __future__ import annotations
@@ -19,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from margsuit.estimator import FILTERS, make_bank
+from margsuit.estimator import FILTERS, REAL_SENSOR_PARAMS, estimate_recording, reference
 from margsuit.estimator import quaternion as quat
-from margsuit.estimator.marins import REAL_SENSOR_PARAMS
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "broad"
 OURS = ("marins-paper", "marins")
@@ -62,25 +64,17 @@ def errors(q_estimate: np.ndarray, q_truth: np.ndarray, movement: np.ndarray) ->
 
 
 def run_ours(name: str, trials: list[dict], params=None) -> list[np.ndarray]:
-    """All trials at once, one filter of the bank per trial (the batch mode the server uses)."""
-    bank = make_bank(name, len(trials), params)
-    lengths = np.array([len(t["imu_gyr"]) for t in trials])
-    longest = int(lengths.max())
+    """Each trial through ``estimate_recording`` (the compiled loop over the whole recording)."""
+    return [estimate_recording(name, np.arange(len(t["imu_gyr"])) / t["rate"], t["imu_gyr"], t["imu_acc"], t["imu_mag"], params).q for t in trials]
 
-    def padded(key):
-        out = np.full((len(trials), longest, 3), np.nan)
-        for j, t in enumerate(trials):
-            out[j, : lengths[j]] = t[key]
-        return out
 
-    gyr, acc, mag = padded("imu_gyr"), padded("imu_acc"), padded("imu_mag")
-    dt = np.array([1.0 / t["rate"] for t in trials])
-    q = np.full((len(trials), longest, 4), np.nan)
-    everyone = np.arange(len(trials))
-    for i in range(longest):
-        idx = everyone[lengths > i]
-        q[idx, i], _, _ = bank.update(idx, gyr[idx, i], acc[idx, i], mag[idx, i], dt[idx], np.ones(len(idx), bool))
-    return [q[j, : lengths[j]] for j in range(len(trials))]
+def reference_differences(trials: list[dict]) -> list[float]:
+    """max |q_kernel - q_reference| of marins-paper on each full trial."""
+    out = []
+    for t, q in zip(trials, run_ours("marins-paper", trials)):
+        time_s = np.arange(len(t["imu_gyr"])) / t["rate"]
+        out.append(float(np.max(np.abs(q - reference.run(time_s, t["imu_gyr"], t["imu_acc"], t["imu_mag"])))))
+    return out
 
 
 def run_vqf(trial: dict) -> np.ndarray:
@@ -159,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--filters", default=",".join(OURS + PEERS), help="comma-separated filters to run")
     parser.add_argument("--ablation", action="store_true", help="also run marins with each addition switched off")
+    parser.add_argument("--reference", action="store_true", help="also hold marins-paper to the numpy reference on every full trial")
     parser.add_argument("--json", type=Path, help="write the per-trial figures here")
     args = parser.parse_args(argv)
     trials = load_trials()
@@ -186,6 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         mean = np.mean(per_trial, axis=0)
         table[label] = {"mean": mean.tolist(), "trials": {t["name"]: e for t, e in zip(trials, per_trial)}}
         print(f"{label:42s} {mean[0]:7.2f} {mean[1]:8.2f} {mean[2]:8.2f} {seconds:8.1f}", flush=True)
+    if args.reference:
+        start = time.perf_counter()
+        differences = reference_differences(trials)
+        print(f"marins-paper, kernel vs numpy reference: max |dq| {max(differences):.1e} over {len(trials)} full trials ({time.perf_counter() - start:.0f} s)")
+        table["reference max |dq|"] = dict(zip((t["name"] for t in trials), differences))
     if args.json:
         args.json.write_text(json.dumps(table, indent=1))
     return 0
