@@ -75,3 +75,11 @@ def run_cli():
         return subprocess.run(margsuit_command(*args), capture_output=True, text=True, timeout=timeout, env=env, **kwargs)
 
     return run
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_filters():
+    """The filters compiled into numba's cache once, before any test starts a process that runs them."""
+    from margsuit.estimator import warm_up
+
+    warm_up()

@@ -106,6 +106,11 @@ class Pipeline:
             workers = c.workers
             self._spawn("pose", pose_stage, self.stop_rest, config=c, connect=connect, listen=listen)
             waiting.append("pose")
+        if workers:
+            # compiled once here into numba's cache, so the workers load it instead of each compiling it
+            from margsuit.server.pipeline.worker import warm_up_filters
+
+            warm_up_filters(c.filter_name)
         for index in range(workers):
             self._spawn(f"worker{index}", worker_stage, self.stop_rest, config=c, index=index, connect=connect, listen=listen)
             waiting.append(f"worker{index}")

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-from margsuit.estimator import FILTER_NAMES, make_bank
+from margsuit.estimator import FILTER_NAMES, make_bank, warm_up
 from margsuit.server.pipeline import scheduling
 from margsuit.server.pipeline.pool import assign
 from margsuit.server.transport import bus, messages
@@ -322,6 +322,7 @@ class Worker:
     def run(self, stop: threading.Event) -> None:
         """Join the pool and process samples until ``stop`` is set; always leaves the bus clean."""
         self._stop_event = stop
+        warm_up_filters(self.filter_name)  # before the token: no segment waits while the kernel compiles
         members = self.session.liveliness().declare_subscriber(bus.WORKER_TOKENS, self._on_worker_token, history=True)
         status_sub = self.session.declare_subscriber("margsuit/*/status", self._on_status)
         token = None
@@ -372,6 +373,16 @@ class Worker:
             token.undeclare()
             for publisher in status_publishers.values():
                 publisher.undeclare()
+
+
+def warm_up_filters(filter_name: str) -> None:
+    """Compile the filters (first start after an install) or load them from numba's cache, saying so
+    when it takes long."""
+    started = time.monotonic()
+    warm_up()
+    took = time.monotonic() - started
+    if took > 2.0:
+        log.info("compiled the %s filter in %.0f s (once after an install; later starts load it from the cache)", filter_name, took)
 
 
 def run_worker(connect: list[str], listen: list[str], filter_name: str, stop, worker_id: str | None = None,

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-from margsuit.estimator import make_bank
+from margsuit.estimator import estimate_recording
 from margsuit.server.recording.csvtext import format_rows, parse_file
 
 from margsuit.errors import UserError
@@ -122,28 +122,16 @@ def open_partial(output: Path) -> IO[str]:
 
 
 def estimate_rows(name: str, samples: np.ndarray, show_progress: bool | None = None) -> np.ndarray:
-    """q_E_S (N, 4) of every row, as ``estimate_recording`` gives it, with a progress bar."""
+    """q_E_S (N, 4) of every row (``estimate_recording``: the loop over rows is compiled), with a
+    progress bar on a terminal."""
     from tqdm import tqdm
 
     count = samples.shape[0]
-    time_s = samples[:, 0]
-    dt = np.diff(time_s, prepend=time_s[:1]) if count else np.zeros(0)
-    mag = samples[:, 7:10]
-    mag_valid = np.isfinite(mag).all(axis=1)
-    bank = make_bank(name, 1)
-    q = np.full((count, 4), np.nan)
-    index = np.zeros(1, dtype=np.intp)
     disable = True if show_progress is False else None  # None: shown only on a terminal
     with tqdm(total=count, unit=" rows", desc=f"estimate {name}", disable=disable, mininterval=0.5) as bar:
-        step = max(1, min(10000, count // 100))
-        for i in range(count):
-            q[i : i + 1] = bank.update(
-                index, samples[i : i + 1, 1:4], samples[i : i + 1, 4:7], mag[i : i + 1], dt[i : i + 1], mag_valid[i : i + 1]
-            )[0]
-            if (i + 1) % step == 0:
-                bar.update(step)
-        bar.update(count - bar.n)
-    return q
+        result = estimate_recording(name, samples[:, 0], samples[:, 1:4], samples[:, 4:7], samples[:, 7:10],
+                                    progress=lambda done: bar.update(done - bar.n))
+    return result.q
 
 
 def write_orientations(handle: IO[str], time_s: np.ndarray, q: np.ndarray) -> None:
