@@ -61,6 +61,18 @@ class SimulatorParams:
     extra_still_s: float | None = None  # s of N-pose after STILL_S; None: 0..2 s from the seed
     facing_deg: float = 0.0  # deg, the wearer's facing direction in E (from +x toward +y)
     second_pose: str | None = None  # "tpose" | "forward_bend": held after the N-pose, before the program
+    # sim:raw, the sensors as they come from the factory and sit in a suit (see SensorErrors):
+    raw: bool = False  # True: hard and soft iron, gyroscope offsets, accelerometer offsets and scale errors
+    hard_iron_max: float = 1.5  # largest hard iron, in units of the field (up to 75 uT at 50 uT)
+    soft_iron_max: float = 0.10  # largest soft-iron distortion: principal gains in 1 -+ this
+    gyr_offset_max_deg: float = 3.0  # deg/s, largest gyroscope offset per axis
+    acc_offset_max: float = 0.3  # m/s^2, largest accelerometer offset per axis
+    acc_scale_max: float = 0.03  # largest accelerometer scale error per axis (3 %)
+    # None: the person wears the sensors from the start. "all": first the sensor-calibration
+    # routine (sensors held still, then each turned through all orientations, CALIBRATION_S),
+    # then the sensors are put on and the program follows; "one_axis": the same routine with
+    # every sensor only spun about its own z axis (too little for a magnetometer fit).
+    calibration_turns: str | None = None
 
 
 # ---- motion: joint angles as smooth functions of time ----
@@ -230,7 +242,104 @@ def _add_second_pose(q_E_B: np.ndarray, in_pose: np.ndarray, second: str) -> Non
         q_E_B[:, index] = quat.multiply(q_E_B[:, index], quat.from_axis_angle(axis, angle * share))
 
 
+# ---- the sensor-calibration routine: still, then every sensor turned through all orientations ----
+
+CAL_STILL_S = 5.0  # s, the sensors lie still (gyroscope offsets, accelerometer check)
+CAL_MOVE_S, CAL_HOLD_S = 2.2, 1.0  # s turning to the next orientation (with one full spin), s held still there
+CAL_PUT_ON_S = 3.0  # s from the last orientation to the sensors' places on the body
+# Twelve "down" directions in the sensor frame: the vertices of an icosahedron, spread evenly.
+_GOLDEN = (1.0 + 5.0**0.5) / 2.0
+CAL_DOWN = np.array([[0, s1, s2 * _GOLDEN] for s1 in (-1, 1) for s2 in (-1, 1)]
+                    + [[s1, s2 * _GOLDEN, 0] for s1 in (-1, 1) for s2 in (-1, 1)]
+                    + [[s2 * _GOLDEN, 0, s1] for s1 in (-1, 1) for s2 in (-1, 1)], dtype=float)
+CAL_DOWN /= np.linalg.norm(CAL_DOWN, axis=1, keepdims=True)
+CAL_TURNING_S = len(CAL_DOWN) * (CAL_MOVE_S + CAL_HOLD_S)
+CALIBRATION_S = CAL_STILL_S + CAL_TURNING_S + CAL_PUT_ON_S  # s, the whole routine before the program
+CAL_TABLE = np.array([0.0, 0.0, 0.9])  # m, where the sensors are held (far from the disturbance)
+
+
+def _calibration_holds(rng: np.random.Generator, turns: str) -> tuple[np.ndarray, np.ndarray]:
+    """q_E_S held by each sensor (K+1, 15, 4): flat first, then in each orientation; spin axes (K, 15, 3).
+
+    ``turns == "all"``: orientation k points the sensor's CAL_DOWN[order[k]] down, any yaw; each
+    move adds a full spin about a sensor axis (x, y, z in turn), so the field sweeps the sphere.
+    ``"one_axis"``: the sensors stay flat and only spin about their z axis.
+    """
+    count = len(CAL_DOWN)
+    yaw = rng.uniform(-np.pi, np.pi, (count + 1, 15))
+    z = np.array([0.0, 0.0, 1.0])
+    holds = np.empty((count + 1, 15, 4))
+    holds[0] = quat.from_axis_angle(z, yaw[0])
+    spin = np.zeros((count, 15, 3))
+    for sensor in range(15):
+        order = rng.permutation(count)
+        for k in range(1, count + 1):
+            if turns == "one_axis":
+                target = quat.from_axis_angle(z, yaw[k, sensor])
+                spin[k - 1, sensor] = z
+            else:
+                # q_E_S maps the sensor's "down" direction d_S onto -z: q = yaw * (rotation from d_S to -z).
+                down = CAL_DOWN[order[k - 1]]
+                axis = np.cross(down, -z)
+                angle = np.arccos(np.clip(np.dot(down, -z), -1.0, 1.0))
+                tilt = quat.from_axis_angle(axis if np.linalg.norm(axis) > 1e-9 else np.array([1.0, 0.0, 0.0]), angle)
+                target = quat.multiply(quat.from_axis_angle(z, yaw[k, sensor]), tilt)
+                spin[k - 1, sensor] = np.eye(3)[(k - 1 + sensor) % 3]
+            previous = holds[k - 1, sensor]
+            if np.dot(previous, target) < 0:
+                target = -target  # the short way; the spin (one full turn) then flips the sign
+            holds[k, sensor] = -target
+    return holds, spin
+
+
+def _calibration_orientation(t_s: np.ndarray, holds: np.ndarray, spin: np.ndarray) -> np.ndarray:
+    """q_E_S (n, 15, 4) of the routine's still and turning parts (t_s < CAL_STILL_S + CAL_TURNING_S)."""
+    step = CAL_MOVE_S + CAL_HOLD_S
+    since = np.clip(t_s - CAL_STILL_S, 0.0, CAL_TURNING_S - 1e-9)
+    k = np.minimum((since // step).astype(int), len(spin) - 1)  # the move (and hold) under way
+    share = _smootherstep((since - k * step) / CAL_MOVE_S)[:, None]  # 0 -> 1 over the move, then 1 held
+    share = np.where((t_s < CAL_STILL_S)[:, None], 0.0, share)
+    start, end = holds[k], -holds[k + 1]  # end: the sign before the spin's flip
+    rotation = quat.to_rotation_vector(quat.multiply(quat.conjugate(start), end))
+    # q = q_start * exp(share * log(q_start^-1 q_end)) * spin(2 pi share)
+    q = quat.multiply(start, quat.from_rotation_vector(share[..., None] * rotation))
+    return quat.multiply(q, quat.from_axis_angle(spin[k], 2.0 * np.pi * np.broadcast_to(share, k.shape + (15,))))
+
+
 # ---- sensors ----
+
+
+@dataclass(frozen=True)
+class SensorErrors:
+    """What a sim:raw sensor adds to the true values, in its own frame (the truth a calibration fits).
+
+        gyr = w + gyr_offset (+ the bias random walk)
+        acc = diag(acc_scale) f + acc_offset (+ the bias random walk)
+        mag = soft_iron m + hard_iron
+    """
+
+    hard_iron: np.ndarray  # (15, 3) uT
+    soft_iron: np.ndarray  # (15, 3, 3), symmetric, near the identity
+    gyr_offset: np.ndarray  # (15, 3) rad/s
+    acc_offset: np.ndarray  # (15, 3) m/s^2
+    acc_scale: np.ndarray  # (15, 3), 1 + the scale error of each axis
+
+
+def _draw_sensor_errors(rng: np.random.Generator, p: "SimulatorParams") -> SensorErrors:
+    direction = rng.normal(size=(15, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    hard_iron = direction * rng.uniform(0.2, p.hard_iron_max, (15, 1)) * p.field_ut
+    # S = R diag(1 + e) R^T: principal gains within 1 -+ soft_iron_max along random axes.
+    axes = quat.to_matrix(quat.normalize(rng.normal(size=(15, 4))))
+    gains = 1.0 + rng.uniform(-p.soft_iron_max, p.soft_iron_max, (15, 3))
+    soft_iron = np.einsum("nij,nj,nkj->nik", axes, gains, axes)
+    return SensorErrors(
+        hard_iron=hard_iron,
+        soft_iron=soft_iron,
+        gyr_offset=rng.uniform(-1.0, 1.0, (15, 3)) * p.gyr_offset_max_deg * DEGREE,
+        acc_offset=rng.uniform(-p.acc_offset_max, p.acc_offset_max, (15, 3)),
+        acc_scale=1.0 + rng.uniform(-p.acc_scale_max, p.acc_scale_max, (15, 3)),
+    )
 
 
 @dataclass(frozen=True)
@@ -288,6 +397,20 @@ class Simulator:
         # One generator per random stream keeps the values independent of the block sizes.
         self._walk_rng = [np.random.default_rng(s) for s in seeds[4:6]]
         self._next_index = 0
+        # sim:raw and the calibration routine draw from generators of their own: plain sim is unchanged.
+        raw_rng = np.random.default_rng(np.random.SeedSequence([self.seed % 2**63, self.person, 17]))
+        self.sensor_errors = _draw_sensor_errors(raw_rng, p) if p.raw else None
+        if p.calibration_turns not in (None, "all", "one_axis"):
+            raise ValueError(f"unknown calibration_turns {p.calibration_turns!r}")
+        self._calibration = (_calibration_holds(np.random.default_rng(np.random.SeedSequence(
+            [self.seed % 2**63, self.person, 18])), p.calibration_turns) if p.calibration_turns else None)
+        # Where the sensors are held during the routine: in a row, 5 cm apart.
+        self.calibration_positions = CAL_TABLE + np.outer(np.arange(15) - 7.0, [0.05, 0.0, 0.0])
+
+    @property
+    def calibration_s(self) -> float:
+        """s of the sensor-calibration routine before the program (0 without one)."""
+        return CALIBRATION_S if self._calibration is not None else 0.0
 
     @property
     def period_s(self) -> float:
@@ -299,6 +422,30 @@ class Simulator:
 
     def truth(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """q_E_B (n,15,4), q_E_S (n,15,4) and sensor positions (n,15,3) at times t_s."""
+        t_s = np.asarray(t_s, dtype=float)
+        if self._calibration is not None:
+            return self._truth_with_routine(t_s)
+        return self._worn_truth(t_s)
+
+    def _truth_with_routine(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The routine (sensors in the hand), the sensors put on over CAL_PUT_ON_S, then the program."""
+        q_E_B, q_E_S, positions = self._worn_truth(t_s - CALIBRATION_S)
+        holds, spin = self._calibration
+        routine_q = _calibration_orientation(t_s, holds, spin)
+        put_on = ((t_s - (CALIBRATION_S - CAL_PUT_ON_S)) / CAL_PUT_ON_S)[:, None]
+        _, worn_q, worn_positions = self._worn_truth(np.zeros(1))
+        share = _smootherstep(put_on)
+        moving_q = quat.slerp(np.broadcast_to(holds[-1], routine_q.shape), np.broadcast_to(worn_q[0], routine_q.shape), share)
+        moving_positions = self.calibration_positions + share[..., None] * (worn_positions[0] - self.calibration_positions)
+        in_hand = (put_on < 0)[..., None]
+        putting_on = ((put_on >= 0) & (put_on < 1))[..., None]
+        q_E_S = np.where(in_hand, routine_q, np.where(putting_on, moving_q, q_E_S))
+        positions = np.where(in_hand, self.calibration_positions, np.where(putting_on, moving_positions, positions))
+        # The segments are where the sensors say (q_E_B = q_E_S q_S_B) until they are worn.
+        q_E_B = np.where(in_hand | putting_on, quat.multiply(q_E_S, quat.conjugate(self.q_B_S)), q_E_B)
+        return q_E_B, q_E_S, positions
+
+    def _worn_truth(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         motion_time = self.program_time(t_s)
         second = self.params.second_pose
         if second is not None:
@@ -328,6 +475,10 @@ class Simulator:
         q_before, q_E_B, q_after = np.split(q_E_B_all, 3)
         p_before, positions, p_after = np.split(positions_all, 3)
         q_E_S = q_E_S_all[count : 2 * count]
+        if self._calibration is not None:
+            # q and -q are one rotation: the routine's pieces may meet with opposite signs.
+            q_before = q_before * np.sign(np.sum(q_before * q_E_B, axis=-1, keepdims=True))
+            q_after = q_after * np.sign(np.sum(q_after * q_E_B, axis=-1, keepdims=True))
         # w_B = 2 vec(conj(q) * dq/dt)
         rate_B = 2.0 * quat.multiply(quat.conjugate(q_E_B), (q_after - q_before) / (2 * h))[..., 1:]
         acceleration_E = (p_after - 2.0 * positions + p_before) / (h * h)
@@ -339,6 +490,11 @@ class Simulator:
         gyr = quat.rotate(quat.conjugate(self.q_B_S), rate_B)
         acc = quat.rotate(quat.conjugate(q_E_S), acceleration_E + np.array([0.0, 0.0, GRAVITY]))
         mag = quat.rotate(quat.conjugate(q_E_S), field_E)
+        if self.sensor_errors is not None:
+            errors = self.sensor_errors
+            gyr = gyr + errors.gyr_offset
+            acc = errors.acc_scale * acc + errors.acc_offset
+            mag = np.einsum("sij,nsj->nsi", errors.soft_iron, mag) + errors.hard_iron
         if p.noise:
             gyr, acc, mag = self._add_errors(gyr, acc, mag)
         flags = np.zeros((count, 15), dtype=np.int64)
@@ -370,6 +526,19 @@ class Simulator:
     def gyr_bias(self) -> np.ndarray:
         """The current gyroscope biases (15, 3), rad/s."""
         return self._state.gyr_bias.copy()
+
+    def sensor_truth(self) -> SensorErrors | None:
+        """sim:raw: every error of every sensor now (the biases' random walk included); else None."""
+        errors = self.sensor_errors
+        if errors is None:
+            return None
+        return SensorErrors(
+            hard_iron=errors.hard_iron + self._state.mag_bias,
+            soft_iron=errors.soft_iron.copy(),
+            gyr_offset=errors.gyr_offset + self._state.gyr_bias,
+            acc_offset=errors.acc_offset + self._state.acc_bias,
+            acc_scale=errors.acc_scale.copy(),
+        )
 
 
 def _random_mountings(rng: np.random.Generator, max_tilt: float) -> np.ndarray:

@@ -87,6 +87,7 @@ class WorkerHealth(msgspec.Struct, frozen=True):
     updates: int  # samples filtered since start
     calls: int = 0  # filter-bank calls since start (updates / calls = mean batch)
     busy: float = 0.0  # fraction of the last status period spent filtering
+    sensor_calibrations: list[str] = []  # "<suit>:<id>" of every sensor calibration it applies
 
 
 class Status(msgspec.Struct, frozen=True):
@@ -142,6 +143,37 @@ class CalibrationRecord(msgspec.Struct, frozen=True):
     calibration: dict[str, Any]  # skeleton.calibration.Calibration.to_dict()
 
 
+class SensorCalibrationRecord(msgspec.Struct, frozen=True):
+    """``margsuit/<suit>/sensor_calibration``: the sensor calibration in force, applied to the imu
+    samples on their way into the filters (the imu streams stay as received)."""
+
+    t_ns: int  # wall time it took effect, ns: every sample of the suit from then on is corrected with it
+    seq: int
+    id: str  # short hash of the numbers; workers report the ids they apply
+    source: str  # the file it came from
+    calibration: dict[str, Any]  # server.acquisition.sensor_calibration.SensorCalibration.to_dict()
+
+
+class SensorErrorTruth(msgspec.Struct, frozen=True):
+    """One simulated sensor's errors (see simulator.SensorErrors), part of ``SensorTruth``."""
+
+    sensor: int  # hub index
+    segment: str
+    hard_iron: Vec3  # uT, sensor frame
+    soft_iron: list[Vec3]  # rows of the symmetric 3x3 matrix: mag = soft_iron m + hard_iron
+    gyr_offset: Vec3  # rad/s, the random walk of the bias included
+    acc_offset: Vec3  # m/s^2, the random walk of the bias included
+    acc_scale: Vec3  # 1 + the scale error of each axis: acc = diag(acc_scale) f + acc_offset
+
+
+class SensorTruth(msgspec.Struct, frozen=True):
+    """``margsuit/<suit>/sensor_truth``: the errors of the simulated raw sensors (``--source sim:raw``)."""
+
+    t_ns: int
+    seq: int
+    sensors: list[SensorErrorTruth]
+
+
 # Stream name (the key part after the suit) -> message type.
 STREAMS: dict[str, type[msgspec.Struct]] = {
     "imu": ImuSample,
@@ -151,6 +183,8 @@ STREAMS: dict[str, type[msgspec.Struct]] = {
     "status": Status,
     "command": Command,
     "calibration": CalibrationRecord,
+    "sensor_calibration": SensorCalibrationRecord,
+    "sensor_truth": SensorTruth,
 }
 
 # Session-wide keys under margsuit/@control/ -> message type.
