@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import datetime
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from margsuit.server.acquisition import sensor_fits as fits
@@ -41,36 +42,41 @@ class ProcedureParams:
     still_s: float = 3.0  # s every sensor must first lie still
     still_timeout_s: float = 30.0  # s after the first sample before turning starts without a still sensor
     turn_timeout_s: float = 120.0  # s of turning after which the fits are made with what there is
-    field_ut: float | None = None  # uT, the local field; None: each magnetometer's own fitted size
+    field_ut: float | None = None  # uT, the local field; None: the median size of the suit's fitted ellipsoids
 
 
-@dataclass
-class SensorProgress:
+class SensorProgress(msgspec.Struct):
     """What the display shows of one sensor."""
 
-    index: int
+    index: int  # hub index
     segment: str
     samples: int = 0
     still_s: float = 0.0  # s of its current still stretch (still phase)
-    gyr_done: bool = False
-    coverage: float = 0.0  # 0..1, live
-    covered: list[bool] = field(default_factory=list)  # per cell of sensor_fits.CELLS
+    gyr_done: bool = False  # its gyroscope offset is measured
+    coverage: float = 0.0  # 0..1 of the sphere, live
+    covered: list[bool] = []  # per cell of sensor_fits.CELLS
     orientations: int = 0  # distinct still orientations held so far
     needs: str = ""  # what it still needs, "" when nothing
 
 
-@dataclass
-class Progress:
-    phase: str
+class Progress(msgspec.Struct):
+    """``margsuit/<suit>/calibrate_sensors``: the procedure as it goes (JSON; for the page, not recorded)."""
+
+    phase: str  # "still", "turn" or "done"
     prompt: str
     elapsed_s: float  # s of sensor time since the phase began
-    timeout_s: float
+    timeout_s: float  # s the phase lasts at most
     sensors: list[SensorProgress]
-    result: list[str] = field(default_factory=list)  # one line per sensor once done
+    result: list[str] = []  # one line per sensor once done
+    output: str = ""  # the file written, once written; "interrupted" when nothing was
 
     @property
     def waiting_for(self) -> list[str]:
         return [s.segment for s in self.sensors if s.needs]
+
+
+def progress_key(suit: str) -> str:
+    return f"margsuit/{suit}/calibrate_sensors"
 
 
 class _Sensor:
@@ -223,17 +229,22 @@ class CalibrationProcedure:
                            needs="" if self.phase == DONE else self._needs(s))
             for s in self.sensors.values()
         ]
-        result = self._result.refusals() if self._result is not None else []
         lines = [] if self._result is None else [_summary(c) for c in self._result.sensors.values()]
         return Progress(self.phase, PROMPTS[self.phase].format(still_s=self.params.still_s), round(elapsed, 2),
-                        timeout, sensors, result=lines or result)
+                        timeout, sensors, result=lines)
 
     def finish(self) -> SensorCalibration:
         """Make the fits with what was fed (at once, whatever the phase) and end the procedure."""
         if self._result is None:
             for sensor in self.sensors.values():
                 sensor.gather()
-            corrections = {index: self._fit(sensor) for index, sensor in self.sensors.items()}
+            field_ut = self.params.field_ut
+            if field_ut is None:
+                # One local field for the whole suit: the median size of the sensors' own ellipsoids.
+                sizes = [fit.radius_ut for fit in (self._fit_magnetometer(s, None) for s in self.sensors.values())
+                         if fit is not None and not fit.refused]
+                field_ut = float(np.median(sizes)) if sizes else None
+            corrections = {index: self._fit(sensor, field_ut) for index, sensor in self.sensors.items()}
             fields = [c.mag_field_ut for c in corrections.values() if not c.mag_refused]
             self._result = SensorCalibration(
                 corrections,
@@ -247,7 +258,13 @@ class CalibrationProcedure:
     def result(self) -> SensorCalibration | None:
         return self._result
 
-    def _fit(self, sensor: _Sensor) -> SensorCorrection:
+    def _fit_magnetometer(self, sensor: _Sensor, field_ut: float | None):
+        mag = sensor.data[:, 7:10]
+        if not len(mag) or not np.isfinite(mag).all(axis=1).any():
+            return None
+        return fits.fit_ellipsoid(mag, field_ut)
+
+    def _fit(self, sensor: _Sensor, field_ut: float | None) -> SensorCorrection:
         correction = SensorCorrection(index=sensor.index, segment=sensor.segment)
         changes: dict = {}
         if not len(sensor.data):
@@ -262,11 +279,10 @@ class CalibrationProcedure:
             changes.update(acc_refused=acc.refused)
         else:
             changes.update(acc_offset=acc.offset, acc_matrix=acc.correction)
-        mag = sensor.data[:, 7:10]
-        if not np.isfinite(mag).all(axis=1).any():
+        fit = self._fit_magnetometer(sensor, field_ut)
+        if fit is None:
             changes.update(mag_refused="no magnetometer (a 6-axis sensor)")
         else:
-            fit = fits.fit_ellipsoid(mag, self.params.field_ut)
             changes.update(mag_residual_ut=fit.residual_ut, mag_coverage=round(fit.coverage, 3))
             if fit.refused:
                 changes.update(mag_refused=fit.refused)

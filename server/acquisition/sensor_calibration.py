@@ -23,10 +23,11 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from margsuit.errors import UserError
@@ -317,7 +318,7 @@ class CalibrationAnnouncer:
     def publish(self) -> None:
         """Say it again (the same t_ns: still the one in force since then)."""
         for suit, publisher in self.publishers.items():
-            self._records[suit] = replace(self._records[suit], seq=self._seq)
+            self._records[suit] = msgspec.structs.replace(self._records[suit], seq=self._seq)
             publisher.put(self._encode(self._records[suit]))
         self._seq += 1
 

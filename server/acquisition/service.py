@@ -39,19 +39,20 @@ _SERIAL = re.compile(r"^serial:(?P<port>[^@]+)(@(?P<baud>[^@]*))?$")
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """Where samples come from: ``sim``, ``serial:PORT[@BAUD]`` or ``replay:FILE.mcap``."""
+    """Where samples come from: ``sim``, ``sim:raw``, ``serial:PORT[@BAUD]`` or ``replay:FILE.mcap``."""
 
     kind: str  # "sim", "serial" or "replay"
     port: str = ""
     baud: int = DEFAULT_BAUD
     path: str = ""
+    raw: bool = False  # sim:raw: simulated sensors with uncalibrated errors (simulator.SensorErrors)
 
     def __str__(self) -> str:
         if self.kind == "serial":
             return f"serial:{self.port}"
         if self.kind == "replay":
             return f"replay:{self.path}"
-        return "sim"
+        return "sim:raw" if self.raw else "sim"
 
 
 def parse_source_spec(text: str) -> SourceSpec:
@@ -59,6 +60,8 @@ def parse_source_spec(text: str) -> SourceSpec:
     text = text.strip()
     if text == "sim":
         return SourceSpec("sim")
+    if text == "sim:raw":
+        return SourceSpec("sim", raw=True)
     if text.startswith("serial:"):
         match = _SERIAL.match(text)
         if match is None or not match["port"].strip():
@@ -75,7 +78,7 @@ def parse_source_spec(text: str) -> SourceSpec:
         if not path:
             raise UserError(f"bad source {text!r}: expected replay:FILE.mcap")
         return SourceSpec("replay", path=path)
-    raise UserError(f"unknown source {text!r}: expected sim, serial:PORT[@BAUD] or replay:FILE.mcap")
+    raise UserError(f"unknown source {text!r}: expected sim, sim:raw, serial:PORT[@BAUD] or replay:FILE.mcap")
 
 
 def default_mapping() -> dict[int, str]:
@@ -134,6 +137,12 @@ def run_acquisition(
     if spec.kind == "sim":
         if not rate_hz > 0:
             raise UserError(f"--rate must be positive (got {rate_hz})")
+        if spec.raw:
+            import dataclasses
+
+            from margsuit.server.acquisition.simulator import SimulatorParams
+
+            simulator_params = dataclasses.replace(simulator_params or SimulatorParams(), raw=True)
         run_simulation(session, suits, rate_hz, seed, stop, simulator_params)
     elif spec.kind == "serial":
         from margsuit.server.acquisition.serial_source import run_serial
@@ -157,6 +166,8 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
     params = dataclasses.replace(params or SimulatorParams(), rate_hz=rate_hz)
     simulators = [Simulator(params, seed=seed, person=k) for k in range(len(suits))]
     channels = [declare_channels(session, suit, segments, truth=True) for suit in suits]
+    # sim:raw: the sensors' errors too, so that a calibration can be held against them
+    error_truth = _SensorTruthPublisher(session, suits, simulators) if params.raw else None
     period_ns = round(1e9 / rate_hz)
     block_size = max(1, round(rate_hz * SIMULATION_BLOCK_S))
     buffers: list[collections.deque] = [collections.deque() for _ in suits]
@@ -175,8 +186,11 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
             refill(k)
         start_wall = time.time_ns()
         start_mono = time.monotonic_ns()
+        source = "sim:raw" if params.raw else "sim"
         for suit in channels:
-            publish_status(suit, "sim", [f"simulating {len(SEGMENTS)} sensors at {rate_hz:g} Hz"])
+            publish_status(suit, source, [f"simulating {len(SEGMENTS)} {'raw ' if params.raw else ''}sensors at {rate_hz:g} Hz"])
+        if error_truth is not None:
+            error_truth.publish(start_wall)
         next_status = time.monotonic() + STATUS_PERIOD_S
         sample = 0  # index of the next sample slot
         while not stop.is_set():
@@ -219,6 +233,44 @@ def run_simulation(session, suits: list[str], rate_hz: float, seed: int, stop: t
             if now >= next_status:
                 next_status = max(next_status + STATUS_PERIOD_S, now)
                 for suit in channels:
-                    publish_status(suit, "sim", now=now)
+                    publish_status(suit, source, now=now)
+                if error_truth is not None:
+                    error_truth.publish(start_wall + sample * period_ns)
     finally:
         undeclare(channels)
+        if error_truth is not None:
+            error_truth.close()
+
+
+class _SensorTruthPublisher:
+    """``margsuit/<suit>/sensor_truth``: the simulated errors of every sensor (sim:raw)."""
+
+    def __init__(self, session, suits: list[str], simulators) -> None:
+        from margsuit.server.acquisition.sensor_calibration import sensor_truth_key
+        from margsuit.server.transport import bus
+
+        self.simulators = simulators
+        self.publishers = [bus.publisher(session, sensor_truth_key(suit)) for suit in suits]
+        self.seq = 0
+
+    def publish(self, t_ns: int) -> None:
+        for simulator, publisher in zip(self.simulators, self.publishers):
+            errors = simulator.sensor_truth()
+            rows = [
+                messages.SensorErrorTruth(
+                    sensor=index, segment=name, hard_iron=tuple(errors.hard_iron[index].tolist()),
+                    soft_iron=[tuple(row) for row in errors.soft_iron[index].tolist()],
+                    gyr_offset=tuple(errors.gyr_offset[index].tolist()), acc_offset=tuple(errors.acc_offset[index].tolist()),
+                    acc_scale=tuple(errors.acc_scale[index].tolist()),
+                )
+                for index, name in enumerate(SEGMENTS)
+            ]
+            publisher.put(messages.encode(messages.SensorTruth(t_ns=t_ns, seq=self.seq, sensors=rows)))
+        self.seq += 1
+
+    def close(self) -> None:
+        for publisher in self.publishers:
+            try:
+                publisher.undeclare()
+            except Exception:  # the session may be closing already
+                pass

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("bench", "the performance benchmark"),
     "emulate": ("emulate", "a serial hub emulator writing the wire protocol to a port"),
     "repair": ("repair", "recover an MCAP recording that was cut short"),
+    "calibrate-sensors": ("calibrate_sensors", "guided gyroscope, accelerometer and magnetometer calibration of every sensor"),
 }
 
 

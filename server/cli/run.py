@@ -10,7 +10,16 @@ from margsuit.server.pipeline.supervisor import run
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--source", default="sim", help="sim | serial:PORT[@BAUD] | replay:FILE.mcap (default sim)")
+    parser.add_argument(
+        "--source", default="sim",
+        help="sim | sim:raw (simulated sensors with uncalibrated errors) | serial:PORT[@BAUD] | replay:FILE.mcap (default sim)",
+    )
+    parser.add_argument(
+        "--sensor-calibration",
+        metavar="FILE.toml",
+        help="sensor calibration from `margsuit calibrate-sensors`: applied to the samples before the filters "
+        "(the imu streams stay as received; the calibration is recorded)",
+    )
     parser.add_argument("--suits", type=int, default=1, help="simulated suits (default 1)")
     parser.add_argument("--rate", type=float, default=100.0, help="sample rate per sensor, Hz (default 100)")
     parser.add_argument(
@@ -75,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     calibrate = args.calibrate
     if calibrate == "auto":
-        calibrate = "npose" if args.source == "sim" else None
+        calibrate = "npose" if args.source in ("sim", "sim:raw") else None
     elif calibrate == "none":
         calibrate = None
     return RunConfig(
@@ -101,6 +110,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         mapping=args.mapping,
         priority=args.priority,
         root=args.root,
+        sensor_calibration=args.sensor_calibration,
     )
 
 

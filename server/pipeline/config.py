@@ -39,6 +39,7 @@ class RunConfig:
     loop: bool = False  # replay source only
     priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/pipeline/scheduling.py)
     root: str = "feet"  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
+    sensor_calibration: str | None = None  # TOML file of calibrate-sensors: applied to the samples before the filters
 
     @property
     def suit_ids(self) -> list[str]:
@@ -56,6 +57,15 @@ def load_body_and_calibration(body_path: str | None, height_m: float, calibratio
     else:
         calibration = Calibration.identity()
     return body, calibration
+
+
+def load_sensor_calibration(path: str | None):
+    """The sensor calibration of ``--sensor-calibration`` (UserError names a bad file), or None."""
+    if not path:
+        return None
+    from margsuit.server.acquisition.sensor_calibration import SensorCalibration
+
+    return SensorCalibration.from_toml(path)
 
 
 def config_metadata(config: RunConfig) -> dict[str, str]:
@@ -111,6 +121,11 @@ def validate(config: RunConfig) -> None:
         _check_readable(config.body)
     if config.calibration:
         _check_writable(config.calibration, "save the calibration to")
+    if config.sensor_calibration:
+        if spec.kind == "replay":
+            raise UserError("--sensor-calibration applies to live sources; for a recording use "
+                            "margsuit reestimate IN.mcap -o OUT.mcap --sensor-calibration FILE.toml")
+        load_sensor_calibration(config.sensor_calibration)
     load_body_and_calibration(config.body, config.height_m, config.calibration)  # fail now, not in a child
     bus.check_endpoint(config.listen)
     for endpoint in config.connect:

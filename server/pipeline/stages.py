@@ -162,15 +162,28 @@ def source_stage(config: RunConfig, connect: list[str], listen: list[str], wait_
         run_acquisition,
     )
 
+    from margsuit.server.pipeline.config import load_sensor_calibration
+
     parsed = parse_source_spec(config.source)
     mapping = parse_mapping(config.mapping) if config.mapping else None
     suits, calibrate = config.suit_ids, config.calibrate
+    sensor_calibration = load_sensor_calibration(config.sensor_calibration)
+    announcer = None
     with bus.open_session(connect=connect, listen=listen) as session:
         _wait_for_tokens(session, wait_for, stop, timeout_s=15.0)
+        if sensor_calibration is not None and parsed.kind != "replay":
+            from margsuit.server.acquisition.sensor_calibration import CalibrationAnnouncer
+
+            # Announced before the first sample; the workers apply it on the way into the filters.
+            announcer = CalibrationAnnouncer(session, suits, sensor_calibration, config.sensor_calibration)
+            announcer.publish()
+            log.info("sensor calibration %s from %s in force (%d sensors)", sensor_calibration.id,
+                     config.sensor_calibration, len(sensor_calibration.sensors))
         if parsed.kind != "replay":
             segments = list((mapping if parsed.kind == "serial" and mapping else default_mapping()).values())
             endpoint = connect[0].replace("0.0.0.0", "<this machine's address>")
-            _wait_for_estimators(session, suits, segments, stop, timeout_s=estimators_timeout_s, endpoint=endpoint)
+            _wait_for_estimators(session, suits, segments, stop, timeout_s=estimators_timeout_s, endpoint=endpoint,
+                                 announcer=announcer)
         token = _announce(session, "source", ready)
         try:
             if parsed.kind == "replay":
@@ -188,6 +201,8 @@ def source_stage(config: RunConfig, connect: list[str], listen: list[str], wait_
                 run_acquisition(session, parsed, suits, config.rate_hz, config.seed, stop, mapping=mapping, simulator_params=params)
         finally:
             token.undeclare()
+            if announcer is not None:
+                announcer.close()
 
 
 def worker_stage(config: RunConfig, index: int, connect: list[str], listen: list[str], stop, ready) -> None:
@@ -224,7 +239,7 @@ def recorder_stage(path: str | None, metadata: dict, connect: list[str], listen:
 
 
 def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, timeout_s: float | None,
-                         endpoint: str = DEFAULT_LISTEN) -> None:
+                         endpoint: str = DEFAULT_LISTEN, announcer=None) -> None:
     """Announce the expected sensors and wait until workers report running each of them.
 
     Workers learn the sensors from status messages and subscribe then; without this wait the
@@ -232,11 +247,16 @@ def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, t
     subscriber alone does not show it: the recorder's ``margsuit/**`` matches every key. So this
     waits for the workers' own status (their segments) and for their subscriptions to reach us.
     ``timeout_s=None`` (``--workers 0``): wait for remote workers as long as it takes, saying so.
+    ``announcer`` (a sensor calibration in force): also until every worker says it applies it,
+    announcing it again meanwhile (once a second), so that no sample is filtered uncorrected.
     """
     from margsuit.server.transport.messages import SensorHealth, Status
 
     expected = {f"{suit}/{name}" for suit in suits for name in segments}
     running: dict[str, set[str]] = {}  # worker -> the segments its last status names
+    applying: dict[str, set[str]] = {}  # worker -> the sensor calibrations it applies
+    wanted_calibrations = announcer.ids() if announcer is not None else set()
+    next_announcement = time.monotonic() + 1.0
 
     def on_status(sample) -> None:
         try:
@@ -245,20 +265,27 @@ def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, t
             return
         for health in status.workers:
             running[health.worker] = set(health.segments)
+            applying[health.worker] = set(health.sensor_calibrations)
 
     status_sub = session.declare_subscriber("margsuit/*/status", on_status)
     status_publishers = {suit: bus.publisher(session, bus.status_key(suit)) for suit in suits}
     probes = [bus.publisher(session, bus.imu_key(suit, name)) for suit in suits for name in segments]
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     next_message = time.monotonic() + 2.0
+    covered, calibrated = set(), False
     try:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             for suit, publisher in status_publishers.items():
                 sensors = [SensorHealth(segment=name, sensor=i, rate_hz=0.0, received=0, dropped=0) for i, name in enumerate(segments)]
                 publisher.put(messages.encode(Status(t_ns=time.time_ns(), seq=0, source="starting", sensors=sensors)))
             covered = expected & set().union(*list(running.values()))
-            if covered == expected and all(probe.matching_status.matching for probe in probes):
+            calibrated = all(wanted_calibrations <= applying.get(worker, set())
+                             for worker, names in list(running.items()) if names & expected)
+            if covered == expected and calibrated and all(probe.matching_status.matching for probe in probes):
                 return
+            if announcer is not None and not calibrated and time.monotonic() >= next_announcement:
+                announcer.publish()
+                next_announcement = time.monotonic() + 1.0
             if deadline is None and time.monotonic() >= next_message:
                 log.info("waiting for estimator workers (%d of %d sensors covered, %d workers): start "
                          "`margsuit worker --connect %s` on this or another machine", len(covered), len(expected),
@@ -266,7 +293,10 @@ def _wait_for_estimators(session, suits: list[str], segments: list[str], stop, t
                 next_message = time.monotonic() + 5.0
             time.sleep(0.05)
         if not stop.is_set():
-            log.warning("started before every sensor had an estimator")
+            if covered == expected and not calibrated:
+                log.warning("started before every worker applied the sensor calibration (workers of another version?)")
+            else:
+                log.warning("started before every sensor had an estimator")
     finally:
         status_sub.undeclare()
         for publisher in (*probes, *status_publishers.values()):

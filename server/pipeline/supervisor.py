@@ -26,6 +26,7 @@ from margsuit.server.pipeline.config import (
     RunConfig,
     config_metadata,
     load_body_and_calibration,
+    load_sensor_calibration,
     validate,
 )
 from margsuit.server.pipeline.stages import (
@@ -95,6 +96,11 @@ class Pipeline:
             "body": {"height_m": body.height_m, "lengths": dict(body.lengths)},
             "calibration": calibration.to_dict(),
         }
+        sensor_calibration = load_sensor_calibration(c.sensor_calibration)
+        if sensor_calibration is not None:
+            # The file as it was when the run started (the channel says when it took effect).
+            metadata["sensor_calibration"] = {"id": sensor_calibration.id, "path": c.sensor_calibration,
+                                              **sensor_calibration.to_dict()}
         self._spawn("recorder", recorder_stage, self.stop_rest, connect=connect, listen=listen, path=c.record, metadata=metadata)
         waiting.append("recorder")
         if c.source.startswith("replay:"):

@@ -86,6 +86,7 @@ class Worker:
         self._changed = threading.Event()
         self.stopping = False
         self._stop_event: threading.Event = threading.Event()
+        self.sensor_calibrations = None  # CalibrationsInForce while running
 
     # ---- membership (Zenoh callback threads) ----
 
@@ -220,6 +221,9 @@ class Worker:
             [sample.mag is not None and not sample.flags & messages.FLAG_MAG_INVALID for _, sample in items]
         )
         mag = np.array([sample.mag if valid else (0.0, 0.0, 0.0) for (_, sample), valid in zip(items, mag_valid)], dtype=float)
+        if self.sensor_calibrations is not None:  # the sensor calibration announced for the suit (imu stays raw)
+            gyr, acc, mag = self.sensor_calibrations.apply(
+                [(segment.suit, sample.sensor, segment.name) for segment, sample in items], gyr, acc, mag)
         dt = np.array(
             [
                 (sample.t_ns - segment.last_t_ns) * 1e-9 if segment.last_t_ns is not None else 0.0
@@ -275,6 +279,7 @@ class Worker:
             updates=self.counters.updates,
             calls=self.counters.calls,
             busy=round(self.counters.busy_s / STATUS_PERIOD_S, 3),
+            sensor_calibrations=self.sensor_calibrations.ids() if self.sensor_calibrations is not None else [],
         )
         self.counters.busy_s = 0.0
         events, self.counters.events = self.counters.events, []
@@ -287,6 +292,9 @@ class Worker:
     def run(self, stop: threading.Event) -> None:
         """Join the pool and process samples until ``stop`` is set; always leaves the bus clean."""
         self._stop_event = stop
+        from margsuit.server.acquisition.sensor_calibration import CalibrationsInForce
+
+        self.sensor_calibrations = CalibrationsInForce(self.session)
         token = self.session.liveliness().declare_token(bus.worker_token(self.id))
         members = self.session.liveliness().declare_subscriber(bus.WORKER_TOKENS, self._on_worker_token, history=True)
         status_sub = self.session.declare_subscriber("margsuit/*/status", self._on_status)
@@ -323,6 +331,7 @@ class Worker:
             status_sub.undeclare()
             members.undeclare()
             token.undeclare()
+            self.sensor_calibrations.close()
             for publisher in status_publishers.values():
                 publisher.undeclare()
 
