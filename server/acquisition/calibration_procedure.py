@@ -26,7 +26,7 @@ from margsuit.server.acquisition.sensor_calibration import SensorCalibration, Se
 STILL, TURN, DONE = "still", "turn", "done"
 TRIM_S = 0.1  # s dropped at both ends of a still stretch (the motion fading in and out)
 ORIENTATION_STILL_S = 0.6  # s of stillness that count as a held orientation
-LIVE_MAG_SAMPLES = 3000  # samples the live coverage looks at per sensor (evenly picked)
+LIVE_MAG_SAMPLES = 1500  # samples the live coverage looks at per sensor (evenly picked)
 COVERAGE_DONE = 0.8  # live coverage at which a sensor needs no more turning (the fit needs MAG_COVERAGE_MIN)
 
 PROMPTS = {
@@ -93,11 +93,22 @@ class _Sensor:
         self.still_means: np.ndarray = np.zeros((0, 3))
         self.orientations = 0
         self.acc_shortfall = ""
+        self.still = np.zeros(0, dtype=bool)  # per row of data: inside a still stretch
 
     def gather(self) -> None:
-        if self.chunks:
-            self.data = np.vstack([self.data, *self.chunks])
-            self.chunks.clear()
+        """Take in the fed chunks and extend the still mask (only its tail can change)."""
+        if not self.chunks:
+            return
+        old = len(self.data)
+        self.data = np.vstack([self.data, *self.chunks])
+        self.chunks.clear()
+        window = max(2, int(round(fits.STILL_WINDOW_S * self.rate_hz)))
+        # A sample's stillness depends on the samples within a window of it: those more than a
+        # window before the old end are settled; recompute from two windows before it.
+        start = max(0, old - 2 * window)
+        fresh = fits.still_mask(self.data[start:, 1:4], self.data[start:, 4:7], self.rate_hz)
+        keep = 0 if start == 0 else start + window
+        self.still = np.concatenate([self.still[:keep], fresh[keep - start:]])
 
     @property
     def rate_hz(self) -> float:
@@ -168,7 +179,7 @@ class CalibrationProcedure:
             return
         gyr, acc = sensor.data[:, 1:4], sensor.data[:, 4:7]
         rate = sensor.rate_hz
-        mask = fits.still_mask(gyr, acc, rate)
+        mask = sensor.still
         runs = fits.still_runs(mask, 1)
         last = runs[-1] if runs and runs[-1][1] == len(mask) else None
         sensor.still_s = 0.0 if last is None else (last[1] - last[0]) / rate
@@ -196,10 +207,10 @@ class CalibrationProcedure:
 
     def _still_means(self, sensor: _Sensor) -> np.ndarray:
         """Mean specific force of every still stretch long enough to count as a held orientation."""
-        gyr, acc = sensor.data[:, 1:4], sensor.data[:, 4:7]
+        acc = sensor.data[:, 4:7]
         rate = sensor.rate_hz
         trim = int(round(TRIM_S * rate))
-        runs = fits.still_runs(fits.still_mask(gyr, acc, rate), int(round(ORIENTATION_STILL_S * rate)))
+        runs = fits.still_runs(sensor.still, int(round(ORIENTATION_STILL_S * rate)))
         return np.array([acc[a + trim : b - trim].mean(axis=0) for a, b in runs]).reshape(-1, 3)
 
     def _needs(self, sensor: _Sensor) -> str:

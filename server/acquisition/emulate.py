@@ -3,7 +3,8 @@
 PORT is a serial device (written with pyserial), ``pty`` (a new pseudo-terminal whose
 path is printed) or ``pty:LINK`` (the same, plus a symlink LINK to it, so that
 ``margsuit run --source serial:LINK`` finds it at a fixed path). The samples come from the
-simulator or from a file: an ``.npz`` in the layout of the 16-IMU full-body recording
+simulator (``sim``, or ``sim:raw`` with uncalibrated sensors, optionally starting with the
+sensor-calibration routine that ``margsuit calibrate-sensors --source serial:LINK`` guides) or from a file: an ``.npz`` in the layout of the 16-IMU full-body recording
 (``t``, ``<segment>.gyr``, ``<segment>.acc``, optional ``<segment>.mag``; qmt segment names
 are mapped onto ours), a ``.csv`` of one sensor in the ``estimate`` format
 (``time_s,gx,gy,gz,ax,ay,az,mx,my,mz``) or a margsuit ``.mcap`` recording (the raw imu
@@ -54,10 +55,14 @@ class HubSample:
     records: np.ndarray  # protocol.RECORD_DTYPE
 
 
-def simulated_samples(rate_hz: float, seed: int, segments: list[str], six_axis: bool) -> Iterator[HubSample]:
+def simulated_samples(rate_hz: float, seed: int, segments: list[str], six_axis: bool, raw: bool = False,
+                      calibration_routine: bool = False) -> Iterator[HubSample]:
+    """The simulator's samples; ``raw``: sim:raw sensors; ``calibration_routine``: the sensor-calibration
+    routine (still, then every sensor turned through all orientations) before the walking program."""
     from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 
-    simulator = Simulator(SimulatorParams(rate_hz=rate_hz), seed=seed)
+    params = SimulatorParams(rate_hz=rate_hz, raw=raw, calibration_turns="all" if calibration_routine else None)
+    simulator = Simulator(params, seed=seed)
     indices = np.array([INDEX[name] for name in segments])
     flags_extra = protocol.FLAG_MAG_INVALID if six_axis else 0
     block_size = max(1, round(rate_hz * 0.5))

@@ -48,7 +48,9 @@ def cell_counts(directions: np.ndarray, cells: np.ndarray = CELLS) -> np.ndarray
     """Samples per coverage cell (len(cells),): each direction (n, 3) falls in the nearest cell."""
     if len(directions) == 0:
         return np.zeros(len(cells), dtype=int)
-    nearest = np.argmax(np.asarray(directions) @ cells.T, axis=1)
+    d = np.asarray(directions, dtype=float)
+    # the dot products without BLAS (whose threads cost more than this small product on a busy machine)
+    nearest = np.argmax(d[:, 0:1] * cells[:, 0] + d[:, 1:2] * cells[:, 1] + d[:, 2:3] * cells[:, 2], axis=1)
     return np.bincount(nearest, minlength=len(cells))
 
 

@@ -28,7 +28,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--source",
         default="sim",
-        help="sim, FILE.npz (full-body layout), FILE.csv (one sensor) or FILE.mcap (a recording) (default sim)",
+        help="sim, sim:raw (uncalibrated sensors), FILE.npz (full-body layout), FILE.csv (one sensor) or FILE.mcap "
+        "(a recording) (default sim)",
+    )
+    parser.add_argument(
+        "--calibration-routine",
+        action="store_true",
+        help="simulator: begin with the sensor-calibration routine (sensors still, then each turned through all "
+        "orientations, about 46 s) for `margsuit calibrate-sensors --source serial:...`, then the walking program",
     )
     parser.add_argument("--rate", type=float, default=100.0, help="simulator sample rate, Hz (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
@@ -64,9 +71,12 @@ def main(args) -> int:
         raise UserError(f"--index must be 0..255 (got {args.index})")
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration must be positive (got {args.duration})")
-    if args.source == "sim":
-        samples, rate_hz = simulated_samples(args.rate, args.seed, segments, args.six_axis), args.rate
-        loop = False
+    if args.source in ("sim", "sim:raw"):
+        samples = simulated_samples(args.rate, args.seed, segments, args.six_axis, raw=args.source == "sim:raw",
+                                    calibration_routine=args.calibration_routine)
+        rate_hz, loop = args.rate, False
+    elif args.calibration_routine:
+        raise UserError("--calibration-routine is for a simulated source (--source sim or sim:raw)")
     else:
         samples, rate_hz = file_samples(Path(args.source), segments, args.index)
         loop = args.loop
