@@ -199,7 +199,9 @@ class CalibrationProcedure:
             picked = mag[np.linspace(0, len(mag) - 1, min(len(mag), LIVE_MAG_SAMPLES)).astype(int)]
             centre = fits.sphere_centre(picked)
             counts = fits.cell_counts(fits._directions(picked, centre))
-            sensor.covered = counts >= fits.CELL_SAMPLES
+            # Cells once reached stay reached (the centre estimate moves a little as data come in, and
+            # a display that loses ground while the user turns misleads); the final fit judges afresh.
+            sensor.covered |= counts >= fits.CELL_SAMPLES
             sensor.coverage = float(np.mean(sensor.covered))
         sensor.still_means = self._still_means(sensor)
         sensor.orientations = len(fits.distinct_orientations(sensor.still_means)) if len(sensor.still_means) else 0
