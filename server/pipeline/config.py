@@ -77,6 +77,11 @@ def validate(config: RunConfig) -> None:
     from margsuit.server.acquisition.service import parse_source_spec
 
     spec = parse_source_spec(config.source)
+    if config.sensor_calibration:
+        if spec.kind == "replay":
+            raise UserError("--sensor-calibration applies to live sources; for a recording use "
+                            "margsuit reestimate IN.mcap -o OUT.mcap --sensor-calibration FILE.toml")
+        load_sensor_calibration(config.sensor_calibration)
     if config.mapping:
         from margsuit.server.acquisition.service import parse_mapping
 
@@ -121,11 +126,7 @@ def validate(config: RunConfig) -> None:
         _check_readable(config.body)
     if config.calibration:
         _check_writable(config.calibration, "save the calibration to")
-    if config.sensor_calibration:
-        if spec.kind == "replay":
-            raise UserError("--sensor-calibration applies to live sources; for a recording use "
-                            "margsuit reestimate IN.mcap -o OUT.mcap --sensor-calibration FILE.toml")
-        load_sensor_calibration(config.sensor_calibration)
+
     load_body_and_calibration(config.body, config.height_m, config.calibration)  # fail now, not in a child
     bus.check_endpoint(config.listen)
     for endpoint in config.connect:
