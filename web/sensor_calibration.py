@@ -2,8 +2,8 @@
 
 It reads the procedure's progress from the bus (``margsuit/<suit>/calibrate_sensors``) and shows
 one sphere per sensor, laid out like the body (head on top, left arm on the left, ...): its 64
-cells are grey until the sensor's field has pointed through them, then green; a sensor that still
-needs turning has its name in the label with what it lacks. The panel says the prompt, the
+cells are grey (amber while it is being turned) until the sensor's field has pointed through them,
+then green; its label says its share of the sphere and what it still needs ("turn", "hold still", "ok"). The panel says the prompt, the
 phase's time and, at the end, the result of every fit and the file written.
 """
 
@@ -35,6 +35,7 @@ LAYOUT = {
     "thigh_l": (-0.22, 0.6), "shank_l": (-0.3, 0.3), "foot_l": (-0.38, 0.0),
     "thigh_r": (0.22, 0.6), "shank_r": (0.3, 0.3), "foot_r": (0.38, 0.0),
 }
+LAYOUT_SCALE = 1.6  # spreads the layout so that the spheres stand apart
 LINGER_S = 3.0  # s the page stays up after the result, so that it can be read there too
 
 
@@ -70,8 +71,13 @@ class SensorCalibrationPage:
             raise UserError(f"http port {self.host}:{self.requested_port} is not available; choose another with --port")
         server = self.server
         server.scene.set_up_direction("+z")
+        # Looking at the layout from the front (-y), all of it in view.
+        server.initial_camera.position = (0.0, -3.4, 1.1)
+        server.initial_camera.look_at = (0.0, 0.0, 1.0)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
         gui = server.gui
         gui.add_markdown("## Sensor calibration")
+        self._steps = gui.add_markdown(steps_markdown(None))
         self._prompt = gui.add_markdown("_waiting for the first samples_")
         self._phase = gui.add_progress_bar(0.0, animated=True)
         self._table = gui.add_markdown("")
@@ -130,6 +136,7 @@ class SensorCalibrationPage:
             self._prompt.content = f"### Done: wrote `{progress.output}`"
         else:
             self._prompt.content = f"### {progress.prompt}"
+        self._steps.content = steps_markdown(progress)
         share = min(1.0, progress.elapsed_s / progress.timeout_s) if progress.timeout_s > 0 else 1.0
         self._phase.value = 100.0 * (1.0 if progress.phase == "done" else share)
         self._table.content = sensor_table(progress)
@@ -139,16 +146,16 @@ class SensorCalibrationPage:
 
     def _draw_sphere(self, sensor, phase: str) -> None:
         x, z = LAYOUT.get(sensor.segment, (1.2 + 0.3 * (sensor.index % 5), 0.3 * (sensor.index // 5)))
-        centre = np.array([x, 0.0, z])
+        centre = np.array([LAYOUT_SCALE * x, 0.0, LAYOUT_SCALE * z])
         covered = np.asarray(sensor.covered, dtype=bool) if sensor.covered else np.zeros(len(CELLS), dtype=bool)
         colours = np.where(covered[:, None], np.array(GREEN), np.array(GREY)).astype(np.uint8)
         if sensor.needs and phase == "turn":
             colours[~covered] = AMBER  # what is still to be turned through
-        text = f"{sensor.segment} {100 * sensor.coverage:.0f} %" + (f": {sensor.needs}" if sensor.needs else " ok")
+        text = sphere_label(sensor, phase)
         entry = self._spheres.get(sensor.segment)
         if entry is None:
             cloud = self.server.scene.add_point_cloud(f"/sensors/{sensor.segment}/cells", points=CELLS * SPHERE_RADIUS_M,
-                                                      colors=colours, point_size=0.03, position=tuple(centre))
+                                                      colors=colours, point_size=0.035, position=tuple(centre))
             label = self.server.scene.add_label(f"/sensors/{sensor.segment}/label", text,
                                                 position=tuple(centre + [0.0, 0.0, SPHERE_RADIUS_M + 0.03]))
             self._spheres[sensor.segment] = (cloud, label)
@@ -156,6 +163,35 @@ class SensorCalibrationPage:
             cloud, label = entry
             cloud.colors = colours
             label.text = text
+
+
+STEPS = (("still", "Keep every sensor still (lay them down)"),
+         ("turn", "Turn every sensor through all orientations, pausing in several"),
+         ("done", "Fit every sensor and write the file"))
+
+
+def steps_markdown(progress: Progress | None) -> str:
+    """The three steps, each marked done, now or next."""
+    now = [phase for phase, _ in STEPS].index(progress.phase) if progress is not None else -1
+    if progress is not None and progress.output:
+        now = len(STEPS)
+    marks = ["done" if k < now else "**now**" if k == now else "next" for k in range(len(STEPS))]
+    return "\n".join(f"{k + 1}. {text}: {mark}" for k, ((_, text), mark) in enumerate(zip(STEPS, marks)))
+
+
+def sphere_label(sensor, phase: str) -> str:
+    """'head 45 % turn', 'head 92 % hold still', 'head 95 % ok': short, the table says the rest."""
+    if not sensor.needs:
+        what = "ok"
+    elif phase == "still":
+        what = "keep still"
+    elif sensor.needs.startswith("turn"):
+        what = "turn"
+    elif sensor.needs.startswith("no samples"):
+        what = "silent"
+    else:
+        what = "hold still"  # in more orientations, or with an axis up and down
+    return f"{sensor.segment} {100 * sensor.coverage:.0f} % {what}"
 
 
 def sensor_table(progress: Progress) -> str:

@@ -27,6 +27,8 @@ STILL, TURN, DONE = "still", "turn", "done"
 TRIM_S = 0.1  # s dropped at both ends of a still stretch (the motion fading in and out)
 ORIENTATION_STILL_S = 0.6  # s of stillness that count as a held orientation
 LIVE_MAG_SAMPLES = 1500  # samples the live coverage looks at per sensor (evenly picked)
+LIVE_RADIUS_UT = (15.0, 200.0)  # uT, a sphere fit outside this is not yet the earth's field
+LIVE_CENTRE_MOVE = 0.1  # share of the radius the live centre may move and keep the cells reached before
 COVERAGE_DONE = 0.8  # live coverage at which a sensor needs no more turning (the fit needs MAG_COVERAGE_MIN)
 
 PROMPTS = {
@@ -94,6 +96,7 @@ class _Sensor:
         self.orientations = 0
         self.acc_shortfall = ""
         self.still = np.zeros(0, dtype=bool)  # per row of data: inside a still stretch
+        self.centre: np.ndarray | None = None  # the live coverage's centre estimate (uT)
 
     def gather(self) -> None:
         """Take in the fed chunks and extend the still mask (only its tail can change)."""
@@ -197,11 +200,17 @@ class CalibrationProcedure:
         mag = mag[np.isfinite(mag).all(axis=1)]
         if len(mag) >= fits.MAG_SAMPLES_MIN // 2:
             picked = mag[np.linspace(0, len(mag) - 1, min(len(mag), LIVE_MAG_SAMPLES)).astype(int)]
-            centre = fits.sphere_centre(picked)
-            counts = fits.cell_counts(fits._directions(picked, centre))
-            # Cells once reached stay reached (the centre estimate moves a little as data come in, and
-            # a display that loses ground while the user turns misleads); the final fit judges afresh.
-            sensor.covered |= counts >= fits.CELL_SAMPLES
+            centre, radius = fits.sphere_fit(picked)
+            if not LIVE_RADIUS_UT[0] <= radius <= LIVE_RADIUS_UT[1] or np.ptp(picked, axis=0).max() < radius:
+                # Not the earth's field (a still sensor's noise, a sixth of a turn): no centre to take directions from yet.
+                sensor.centre, sensor.covered[:] = None, False
+            else:
+                reached = fits.cell_counts(fits._directions(picked, centre)) >= fits.CELL_SAMPLES
+                if sensor.centre is not None and np.linalg.norm(centre - sensor.centre) < LIVE_CENTRE_MOVE * radius:
+                    # Cells once reached stay reached while the centre holds (a display that loses ground
+                    # while the user turns misleads); the final fit judges the coverage afresh.
+                    reached |= sensor.covered
+                sensor.centre, sensor.covered = centre, reached
             sensor.coverage = float(np.mean(sensor.covered))
         sensor.still_means = self._still_means(sensor)
         sensor.orientations = len(fits.distinct_orientations(sensor.still_means)) if len(sensor.still_means) else 0

@@ -59,6 +59,13 @@ def coverage(directions: np.ndarray) -> float:
     return float(np.mean(cell_counts(directions) >= CELL_SAMPLES))
 
 
+def sphere_fit(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of the sphere that best fits ``points`` (n, 3), as sphere_centre."""
+    points = np.asarray(points, dtype=float)
+    centre = sphere_centre(points)
+    return centre, float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
+
+
 def sphere_centre(points: np.ndarray) -> np.ndarray:
     """Centre of the sphere that best fits ``points`` (n, 3), linear least squares (Kasa's fit).
 
