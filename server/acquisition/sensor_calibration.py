@@ -365,6 +365,11 @@ class CalibrationsInForce:
         log.info("%s: applying sensor calibration %s (%d sensors, from %s)", suit, calibration.id,
                  len(calibration.sensors), record.source)
 
+    @property
+    def active(self) -> bool:
+        """A calibration is in force for some suit (without one, the hot path skips ``apply``)."""
+        return bool(self._suits)
+
     def ids(self) -> list[str]:
         with self._lock:
             return sorted(f"{suit}:{entry[0]}" for suit, entry in self._suits.items())

@@ -221,7 +221,7 @@ class Worker:
             [sample.mag is not None and not sample.flags & messages.FLAG_MAG_INVALID for _, sample in items]
         )
         mag = np.array([sample.mag if valid else (0.0, 0.0, 0.0) for (_, sample), valid in zip(items, mag_valid)], dtype=float)
-        if self.sensor_calibrations is not None:  # the sensor calibration announced for the suit (imu stays raw)
+        if self.sensor_calibrations is not None and self.sensor_calibrations.active:  # announced by the source (imu stays raw)
             gyr, acc, mag = self.sensor_calibrations.apply(
                 [(segment.suit, sample.sensor, segment.name) for segment, sample in items], gyr, acc, mag)
         dt = np.array(
