@@ -414,7 +414,6 @@ def test_a_malformed_pose_is_recorded_without_transforms_and_recording_goes_on(t
     thread: nothing after it was recorded. Now it is kept as it came, the tf and the BVH leave it out."""
     import msgspec
 
-    from margsuit.server.transport import messages
     from margsuit.server.recording.recorder import tf_topic
 
     items = [(key, m) for key, m in simulated_messages(30, seed=12) if key.endswith("/pose")]

@@ -4,7 +4,6 @@ standard mcap reader and compared whole; commands, errors, metadata, kill -9 rec
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

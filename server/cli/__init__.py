@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulate": ("emulate", "a serial hub emulator writing the wire protocol to a port"),
     "repair": ("repair", "recover an MCAP recording that was cut short"),
     "credentials": ("credentials", "make a studio's bus credentials (certificates for TLS)"),
+    "calibrate-sensors": ("calibrate_sensors", "guided gyroscope, accelerometer and magnetometer calibration of every sensor"),
 }
 
 

@@ -99,6 +99,7 @@ class Worker:
         self._changed = threading.Event()
         self.stopping = False
         self._stop_event: threading.Event = threading.Event()
+        self.sensor_calibrations = None  # CalibrationsInForce while running
 
     # ---- membership (Zenoh callback threads) ----
 
@@ -254,6 +255,9 @@ class Worker:
             [sample.mag is not None and not sample.flags & messages.FLAG_MAG_INVALID for _, sample in items]
         )
         mag = np.array([sample.mag if valid else (0.0, 0.0, 0.0) for (_, sample), valid in zip(items, mag_valid)], dtype=float)
+        if self.sensor_calibrations is not None and self.sensor_calibrations.active:  # announced by the source (imu stays raw)
+            gyr, acc, mag = self.sensor_calibrations.apply(
+                [(segment.suit, sample.sensor, segment.name) for segment, sample in items], gyr, acc, mag)
         dt = np.array(
             [
                 (sample.t_ns - segment.last_t_ns) * 1e-9 if segment.last_t_ns is not None else 0.0
@@ -310,6 +314,7 @@ class Worker:
             updates=self.counters.updates,
             calls=self.counters.calls,
             busy=round(self.counters.busy_s / STATUS_PERIOD_S, 3),
+            sensor_calibrations=self.sensor_calibrations.ids() if self.sensor_calibrations is not None else [],
         )
         self.counters.busy_s = 0.0
         events, self.counters.events = self.counters.events, []
@@ -323,6 +328,9 @@ class Worker:
         """Join the pool and process samples until ``stop`` is set; always leaves the bus clean."""
         self._stop_event = stop
         warm_up_filters(self.filter_name)  # before the token: no segment waits while the kernel compiles
+        from margsuit.server.acquisition.sensor_calibration import CalibrationsInForce
+
+        self.sensor_calibrations = CalibrationsInForce(self.session)
         members = self.session.liveliness().declare_subscriber(bus.WORKER_TOKENS, self._on_worker_token, history=True)
         status_sub = self.session.declare_subscriber("margsuit/*/status", self._on_status)
         token = None
@@ -333,6 +341,7 @@ class Worker:
         except BaseException:
             status_sub.undeclare()
             members.undeclare()
+            self.sensor_calibrations.close()
             raise
         with self._lock:
             self.live_workers.add(self.id)
@@ -371,6 +380,7 @@ class Worker:
             status_sub.undeclare()
             members.undeclare()
             token.undeclare()
+            self.sensor_calibrations.close()
             for publisher in status_publishers.values():
                 publisher.undeclare()
 

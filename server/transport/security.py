@@ -12,7 +12,7 @@ listener can be opened by mistake) and both ends show a certificate of the studi
 during the handshake and sees nothing. A server session also enforces the roles with Zenoh's
 ``access_control``, on what it receives and what it sends (default deny): a peer whose
 certificate's common name is ``margsuit-server`` may do anything under ``margsuit/``; one with
-``margsuit-worker`` may read ``imu`` and ``status``, write ``orientation`` and ``status``, and hold
+``margsuit-worker`` may read ``imu``, ``status`` and ``sensor_calibration``, write ``orientation`` and ``status``, and hold
 and watch the pool's liveliness tokens, nothing else (no command, no pose, no samples). The
 names of the peers are not checked against their addresses (``verify_name_on_connect: false``):
 peers reach each other by the addresses they gossip, which a certificate cannot list in advance;
@@ -204,6 +204,9 @@ def _rule(rule_id: str, messages: list[str], flow: str, keys: list[str]) -> dict
     return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys}
 
 
+SENSOR_CALIBRATION = "margsuit/*/sensor_calibration"
+
+
 def server_access_control() -> dict[str, object]:
     """The ``access_control`` of a server session: servers do anything, workers what a worker needs.
 
@@ -214,8 +217,11 @@ def server_access_control() -> dict[str, object]:
     pool = [WORKER_TOKENS]
     worker_rules = [
         _rule("worker-writes", ["put"], "ingress", ["margsuit/*/orientation/*", "margsuit/*/status"]),
-        _rule("worker-reads", ["declare_subscriber"], "ingress", ["margsuit/*/imu/*", "margsuit/*/status"]),
-        _rule("worker-is-fed", ["put"], "egress", ["margsuit/*/imu/*", "margsuit/*/status"]),
+        _rule("worker-reads", ["declare_subscriber"], "ingress", ["margsuit/*/imu/*", "margsuit/*/status", SENSOR_CALIBRATION]),
+        _rule("worker-is-fed", ["put"], "egress", ["margsuit/*/imu/*", "margsuit/*/status", SENSOR_CALIBRATION]),
+        # the sensor calibration in force, asked for by a worker that joins late
+        _rule("worker-asks", ["query"], "ingress", [SENSOR_CALIBRATION]),
+        _rule("worker-is-answered", ["reply"], "egress", [SENSOR_CALIBRATION]),
         # The server's subscriptions, so that a worker's orientations and status reach them.
         _rule("worker-is-heard", ["declare_subscriber"], "egress", ["margsuit/**"]),
         _rule("worker-pool-in", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"],
