@@ -126,6 +126,21 @@ def test_a_worker_reads_samples_and_writes_orientations_but_sends_no_command(stu
             subscriber.undeclare()
 
 
+def test_a_worker_is_told_the_sensor_calibration_in_force_and_can_ask_for_it(studio):
+    key = "margsuit/suit0/sensor_calibration"
+    endpoint = bus.free_tcp_endpoint(protocol="tls")
+    with bus.open_session(listen=[endpoint], security=secured(studio / "server")) as server, \
+            bus.open_session(connect=[endpoint], security=secured(studio / "worker")) as worker:
+        queryable = server.declare_queryable(key, lambda query: query.reply(key, b"in force"))
+        announced = Inbox()
+        subscriber = worker.declare_subscriber("margsuit/*/sensor_calibration", announced)
+        put_until_received(server, key, announced, b"announced")
+        replies = [reply.ok.payload.to_bytes() for reply in worker.get("margsuit/*/sensor_calibration", timeout=WAIT_S) if reply.ok]
+        assert replies == [b"in force"]
+        subscriber.undeclare()
+        queryable.undeclare()
+
+
 def test_workers_see_each_others_tokens_through_a_secured_server(studio):
     endpoint = bus.free_tcp_endpoint(protocol="tls")
     with bus.open_session(listen=[endpoint], security=secured(studio / "server")) as server, \

@@ -221,7 +221,7 @@ def server_access_control() -> dict[str, object]:
         _rule("worker-is-fed", ["put"], "egress", ["margsuit/*/imu/*", "margsuit/*/status", SENSOR_CALIBRATION]),
         # the sensor calibration in force, asked for by a worker that joins late
         _rule("worker-asks", ["query"], "ingress", [SENSOR_CALIBRATION]),
-        _rule("worker-is-answered", ["reply"], "egress", [SENSOR_CALIBRATION]),
+        _rule("worker-is-answered", ["declare_queryable", "reply"], "egress", [SENSOR_CALIBRATION]),
         # The server's subscriptions, so that a worker's orientations and status reach them.
         _rule("worker-is-heard", ["declare_subscriber"], "egress", ["margsuit/**"]),
         _rule("worker-pool-in", ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"],
