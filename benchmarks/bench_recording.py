@@ -9,11 +9,9 @@ process; reports messages sent, received, written, lost, the file size and the w
 largest backlog. ``reestimate``: records one simulated suit (imu + truth) for --seconds,
 then re-estimates it headless: offline (file -> filters + skeleton), a full ``--reestimate``
 replay at speed 0 onto the bus with no subscriber, and the same with a subscriber process
-receiving every message; each in one process and with the filter banks in a process of their
-own (``parallel``, the default on 2 cores or more), run alternately. Each reports the multiple of
-real time (best and median), the time per tick, the part of it inside the banks and this
-thread's CPU per tick, and the parallel / one-process ratio of the same run; a bare
-bank.update is the baseline.
+receiving every message. Each reports the multiple of real time (best and median) and the time
+per tick with the part inside the bank calls, beside two baselines of the same run: reading the
+file and decoding its imu samples alone, and a bare bank.update per tick.
 """
 
 from __future__ import annotations
@@ -132,21 +130,16 @@ def _counter(endpoint: str, ready, stop, count) -> None:
         subscriber.undeclare()
 
 
-def _split(label: str, recorded_s: float, ticks: int, runs: list[tuple[float, float, float, float]]) -> float:
-    """One line per mode: best and median of the runs (wall s, this thread's CPU s, s inside the
-    banks, the bank process's CPU s); CPU per tick of each stage from the least of the runs."""
+def _report(label: str, recorded_s: float, ticks: int, runs: list[tuple[float, float]]) -> float:
+    """One line: best and median of the runs (wall s, s inside the banks); the time per tick."""
     runs = sorted(runs)
-    total_s, median_s = runs[0][0], runs[len(runs) // 2][0]
-    cpu_s, bank_s, process_s = (min(run[column] for run in runs) for column in (1, 2, 3))
-    per = lambda seconds: f"{seconds / ticks * 1e3:.3f} ms"  # noqa: E731
-    stages = f"this thread's CPU {per(cpu_s)}"
-    if process_s:
-        stages += f", the bank process's CPU {per(process_s)} (two free cores: <= {recorded_s / max(cpu_s, process_s):.0f} x)"
+    best, median = runs[0][0], runs[len(runs) // 2][0]
+    bank = min(run[1] for run in runs)
     print(
-        f"{label}: {recorded_s:g} s of one suit in {total_s:.3f} s = {recorded_s / total_s:.1f} x real time "
-        f"(median of {len(runs)} {recorded_s / median_s:.1f} x); per tick {per(total_s)}: bank calls {per(bank_s)}; {stages}"
+        f"{label}: {recorded_s:g} s of one suit in {best:.3f} s = {recorded_s / best:.1f} x real time "
+        f"(median of {len(runs)} {recorded_s / median:.1f} x); per tick {best / ticks * 1e3:.3f} ms, of it bank calls {bank / ticks * 1e3:.3f} ms"
     )
-    return total_s
+    return best
 
 
 def bench_reestimate(seconds: float, repeats: int) -> None:
@@ -154,7 +147,7 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     from test_recording import record, simulated_messages
 
     from margsuit.estimator import make_bank
-    from margsuit.server.recording.reestimate import can_run_in_parallel, reestimate_batches, reestimator_for
+    from margsuit.server.recording.reestimate import Reestimation, _decode_samples
     from margsuit.server.recording.replay import Replayer
 
     rate_hz = 100.0
@@ -164,54 +157,58 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     record(path, items, paced=False)
     recorded_s = ticks / rate_hz  # sensor time; the unpaced recording's own log times span less
     print(f"one suit, 15 sensors at {rate_hz:g} Hz, {recorded_s:g} s: {ticks} ticks, {len(items)} messages (imu + truth)")
-    print(
-        f"{repeats} runs of each, one process and with the filter banks in a process of their own (parallel; the default "
-        f"now would be {'parallel' if can_run_in_parallel() else 'one process'}, load average {os.getloadavg()[0]:.1f} on "
-        f"{len(os.sched_getaffinity(0))} cores), alternating; 50 x real time = {1e3 / rate_hz / 50:.3f} ms per tick in all"
-    )
-    modes = (("one process", False), ("parallel", True))
+    print(f"{repeats} runs of each, alternating; load average {os.getloadavg()[0]:.1f} on {len(os.sched_getaffinity(0))} cores")
 
-    def offline(parallel: bool) -> tuple[float, float, float, float]:
-        started, cpu = time.perf_counter(), time.thread_time()
-        with open_recording(path) as recording, reestimator_for(recording, parallel=parallel) as estimator:
-            for _ in reestimate_batches(recording, estimator):
-                pass
-        return time.perf_counter() - started, time.thread_time() - cpu, estimator.bank_s, estimator.bank_process_cpu_s
+    def read_only() -> tuple[float, float]:
+        """The baseline: open the file, read its chunks and decode the imu samples, no filter, no skeleton."""
+        started = time.perf_counter()
+        with open_recording(path) as recording:
+            imu = {c for c, channel in recording.contents.channels.items() if "/imu/" in channel.topic}
+            for block in recording.blocks(channels=imu):
+                _decode_samples(block.payloads())
+        return time.perf_counter() - started, 0.0
 
-    def replay(session, parallel: bool) -> tuple[tuple[float, float, float, float], int, int]:
-        """Opening the file, declaring the publishers (and starting the bank process) and the replay itself, as the command does them."""
-        started, cpu = time.perf_counter(), time.thread_time()
-        replayer = Replayer(session, path, speed=0.0, reestimate=True, parallel=parallel)
+    def offline() -> tuple[float, float]:
+        started = time.perf_counter()
+        with open_recording(path) as recording:
+            reestimation = Reestimation.of(recording)
+            for block in recording.blocks():
+                reestimation.run(block)
+            reestimation.finish()
+        return time.perf_counter() - started, reestimation.bank_s
+
+    def replay(session) -> tuple[tuple[float, float], int, int]:
+        """Opening the file, declaring the publishers and the replay itself, as the command does them."""
+        started = time.perf_counter()
+        replayer = Replayer(session, path, speed=0.0, reestimate=True)
         with replayer:
             replayer.run(threading.Event())
-        took = time.perf_counter() - started
-        split = (took, time.thread_time() - cpu, replayer.reestimator.bank_s, replayer.reestimator.bank_process_cpu_s)
-        return split, replayer.published, replayer.unheard
+        return (time.perf_counter() - started, replayer.reestimation.bank_s), replayer.published, replayer.unheard
 
-    def both(label: str, run) -> None:
-        runs: dict[bool, list] = {False: [], True: []}
-        for _ in range(repeats):
-            for _, parallel in modes:
-                runs[parallel].append(run(parallel))
-        best = {parallel: _split(f"{label}, {name}", recorded_s, ticks, runs[parallel]) for name, parallel in modes}
-        print(f"  parallel / one process in this run: {best[False] / best[True]:.2f} x as fast")
-
-    both("offline (file -> filters + skeleton, no bus)", offline)
     endpoint = bus.free_tcp_endpoint()
     counts: list[tuple[int, int]] = []
 
     def replayed(session):
-        def run(parallel: bool) -> tuple[float, float, float, float]:
-            split, published, unheard = replay(session, parallel)
+        def run() -> tuple[float, float]:
+            split, published, unheard = replay(session)
             counts.append((published, unheard))
             return split
 
         return run
 
+    modes = [("baseline: read and decode the imu samples only", read_only), ("offline re-estimation (file -> filters + skeleton, no bus)", offline)]
     with bus.open_session(listen=[endpoint]) as session:
-        both("replay --reestimate --speed 0, headless, no subscriber", replayed(session))
+        modes.append(("replay --reestimate --speed 0, headless, no subscriber", replayed(session)))
+        runs: dict[str, list] = {label: [] for label, _ in modes}
+        for _ in range(repeats):
+            for label, run in modes:
+                runs[label].append(run())
+        best = {label: _report(label, recorded_s, ticks, runs[label]) for label, _ in modes}
+        baseline = best[modes[0][0]]
+        for label, _ in modes[1:]:
+            print(f"  {label}: {best[label] / baseline:.2f} x the baseline's time")
         published, unheard = counts[-1]
-        print(f"  {published} messages out, {unheard} of them matched no subscriber (not encoded, not put)")
+        print(f"  replay: {published} messages out, {unheard} of them matched no subscriber (not encoded, not put)")
         context = multiprocessing.get_context("spawn")
         ready, stop, count = context.Event(), context.Event(), context.Value("q", 0)
         process = context.Process(target=_counter, args=(endpoint, ready, stop, count))
@@ -222,7 +219,8 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
             time.sleep(0.01)
         probe.undeclare()
         counts.clear()
-        both("replay --reestimate --speed 0, a subscriber process on margsuit/**", replayed(session))
+        run = replayed(session)
+        _report("replay --reestimate --speed 0, a subscriber process on margsuit/**", recorded_s, ticks, [run() for _ in range(repeats)])
         time.sleep(1.0)
         stop.set()
         process.join(30)
@@ -239,11 +237,7 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
             bank.update(index, gyr, acc, mag, dt, valid)
         per_call.append((time.perf_counter() - started) / 200)
     per_call = min(per_call)
-    print(
-        f"baseline, bank.update alone for 15 sensors: {per_call * 1e3:.3f} ms per call; "
-        f"the bank alone bounds re-estimation at {1 / per_call / rate_hz:.1f} x real time (in one process, or in "
-        f"parallel when the rest costs less than the bank), and 50 x needs each stage <= {1e3 / rate_hz / 50:.3f} ms per tick"
-    )
+    print(f"baseline, bank.update alone for 15 sensors, one call per tick: {per_call * 1e3:.3f} ms per call = {1 / per_call / rate_hz:.1f} x real time")
 
 
 def main() -> None:

@@ -13,12 +13,14 @@ from margsuit.estimator import quaternion
 from margsuit.server.transport import bus, messages
 from margsuit.errors import UserError
 from margsuit.server.recording.mcap_io import open_recording
-from margsuit.server.recording.reestimate import CALIBRATION, Reestimator, reestimate_batches, reestimator_for
+from margsuit.server.recording.mcap_io import MessageBlock
+from margsuit.server.recording.reestimate import CALIBRATION, Reestimation, Settings
 from margsuit.server.recording.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration
 from margsuit.skeleton.posture import ANGLE_NAMES, compute_posture, compute_postures, contact_points, foot_points
 from margsuit.skeleton.segments import INDEX, SEGMENTS
+from mcap.records import Channel
 from test_recording import record, simulated_messages, wait_matched, wait_until
 
 
@@ -259,11 +261,10 @@ def test_pause_play_seek_speed_and_loop_commands(paced_recording, sessions):
             commands.undeclare()
 
 
-def reestimated(server, client, path: str, speed: float = 0.0, parallel: bool | None = None) -> tuple[list, list, list]:
+def reestimated(server, client, path: str, speed: float = 0.0) -> tuple[list, list, list]:
     collector = Collector(client)
     wait_for_subscriber(server, bus.imu_key("suit0", "head"))
-    with Replayer(server, path, speed, reestimate=True, parallel=parallel) as replayer:
-        assert parallel is None or replayer.reestimator.parallel == parallel
+    with Replayer(server, path, speed, reestimate=True) as replayer:
         replayer.run(threading.Event())
     with open_recording(path) as recording:
         imu_count = sum(1 for m in recording.messages() if "/imu/" in m.topic)
@@ -287,27 +288,31 @@ def test_reestimation_is_identical_run_to_run_and_tracks_the_truth(paced_recordi
     sent_raw = [(key, messages.encode(m)) for key, m in items if key.split("/")[2] in ("imu", "truth", "status", "calibration")]
     assert sorted(raw) == sorted(sent_raw)
     assert len(poses) == 150 and [p.t_ns for p in poses] == sorted(p.t_ns for p in poses)
-    # Equal to the offline re-estimator over the same file, message for message.
-    with open_recording(path) as recording:
-        offline = reestimator_for(recording)
-        outputs = []
-        for m in recording.messages():
-            parts = m.topic.split("/")
-            if parts[2] == "imu":
-                outputs += offline.add(parts[1], parts[3], messages.decode(messages.ImuSample, m.data))
-        outputs += offline.finish()
-    assert [o for _, segment, o in outputs if segment is not None] == [o for _, o in orientations]
-    assert [p for _, segment, p in outputs if segment is None] == poses
-    # And to the batch path over the file's chunks.
-    with open_recording(path) as recording:
-        ticks = [tick for batch in reestimate_batches(recording, reestimator_for(recording)) for tick in batch]
-    assert [o for tick in ticks for _, o in tick.orientations()] == [o for _, o in orientations]
-    assert [tick.pose() for tick in ticks] == poses
+    # Equal to the offline re-estimation over the same file, a chunk at a time and a message at a time.
+    for cut in (None, 1):
+        frames = offline_frames(path, cut)
+        assert [frames_list.orientation(row)[2] for frames_list in frames for row in range(frames_list.orientation_count)] == [o for _, o in orientations]
+        assert [frames_list.pose(row)[1] for frames_list in frames for row in range(frames_list.pose_count)] == poses
     # The filter was fed the right samples: after 1 s it follows the simulator's truth.
     truth = {(key.split("/")[3], m.t_ns): m.q for key, m in items if "/truth/" in key}
     late = [(key.split("/")[3], o) for key, o in orientations if o.t_ns >= 1.0e9]
     errors = quaternion.angle_between(np.array([o.q for _, o in late]), np.array([truth[(s, o.t_ns)] for s, o in late]))
     assert np.degrees(np.median(errors)) < 10.0
+
+
+def offline_frames(path: str, cut: int | None = None, **settings) -> list:
+    """The Frames of re-estimating a file offline, its chunks whole or cut into pieces of ``cut`` messages."""
+    with open_recording(path) as recording:
+        reestimation = Reestimation.of(recording, **settings)
+        out = []
+        for block in recording.blocks():
+            step = cut or len(block)
+            out += [reestimation.run(block.take(slice(begin, begin + step))) for begin in range(0, len(block), step)]
+        return out + [reestimation.finish()]
+
+
+def all_poses(frames: list) -> list:
+    return [f.pose(row) for f in frames for row in range(f.pose_count)]
 
 
 def random_calibration(rng) -> Calibration:
@@ -330,9 +335,18 @@ def test_batch_postures_equal_a_loop_of_compute_posture():
             assert np.array_equal([one.angles[name] for name in ANGLE_NAMES], angles[frame])
 
 
-def two_suit_events(rng) -> list:
-    """Two suits interleaved tick by tick; suit1 lacks its head sensor, its left hand is 6-axis, and a
-    recorded calibration for it comes into force a third of the way in."""
+EVENT_CHANNELS = {
+    number: Channel(id=number, schema_id=0, topic=topic, message_encoding="json", metadata={})
+    for number, topic in enumerate(
+        [bus.imu_key(suit, segment) for suit in ("suit0", "suit1") for segment in SEGMENTS] + [bus.calibration_key("suit1")], start=1
+    )
+}
+_CHANNEL_OF = {channel.topic: number for number, channel in EVENT_CHANNELS.items()}
+
+
+def two_suit_events(rng) -> list[tuple[str, bytes]]:
+    """Two suits interleaved tick by tick, as (key, JSON); suit1 lacks its head sensor, its left hand is
+    6-axis, and a recorded calibration for it comes into force a third of the way in."""
     first = [(key, m) for key, m in simulated_messages(60, "suit0", seed=7) if "/imu/" in key]
     second = [
         (key, msgspec.structs.replace(m, mag=None) if key.endswith("/hand_l") else m)
@@ -341,68 +355,69 @@ def two_suit_events(rng) -> list:
     ]
     events = []
     for tick in range(60):
-        for key, sample in first[tick * 15 : tick * 15 + 15] + second[tick * 14 : tick * 14 + 14]:
-            parts = key.split("/")
-            events.append((len(events), parts[1], INDEX[parts[3]], messages.encode(sample)))
+        events += [(key, messages.encode(sample)) for key, sample in first[tick * 15 : tick * 15 + 15] + second[tick * 14 : tick * 14 + 14]]
         if tick == 20:
             record = messages.CalibrationRecord(t_ns=0, seq=1, method="npose", calibration=random_calibration(rng).to_dict())
-            events.append((len(events), "suit1", CALIBRATION, record))
+            events.append((bus.calibration_key("suit1"), messages.encode(record)))
     return events
 
 
-def test_reestimation_in_batches_equals_one_sample_at_a_time():
+def block_of(events: list[tuple[str, bytes]]) -> MessageBlock:
+    """The events as one MessageBlock on EVENT_CHANNELS (log time: the event's position)."""
+    lengths = np.array([len(data) for _, data in events], dtype=np.int64)
+    end = np.cumsum(lengths)
+    count = np.arange(len(events), dtype=np.int64)
+    channel = np.array([_CHANNEL_OF[key] for key, _ in events], dtype=np.int64)
+    return MessageBlock(b"".join(data for _, data in events), channel, count, count, end - lengths, end)
+
+
+EXPECTED = {"suit0": frozenset(range(15)), "suit1": frozenset(range(15)) - {INDEX["head"]}}
+
+
+def outputs_of(frames: list, offsets: list[int]) -> list:
+    """(block row, suit, segment or None, message) of everything the Frames give, in the order they go out."""
+    out = []
+    for f, offset in zip(frames, offsets):
+        for after, is_pose, row in f.order():
+            if is_pose:
+                suit, pose = f.pose(row)
+                out.append((after + offset if after >= 0 else None, suit, None, pose))
+            else:
+                out.append((after + offset, *f.orientation(row)))
+    return out
+
+
+def test_reestimation_in_pieces_equals_one_sample_at_a_time():
     rng = np.random.default_rng(3)
-    events = two_suit_events(rng)
-    expected = {"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}}
-    one = Reestimator(expected_segments=expected)
-    reference = []  # (position of the event, suit, segment or None, message)
-    for position, suit, index, payload in events:
-        if index == CALIBRATION:
-            one.calibration_record(suit, payload)
-        else:
-            reference += [(position, *out) for out in one.add(suit, SEGMENTS[index], messages.decode(messages.ImuSample, payload))]
-    reference += [(None, *out) for out in one.finish()]
-    assert sum(1 for _, _, segment, _ in reference if segment is None) == 120
-    # Batches cut anywhere (ticks carried from one batch into the next), and the whole stream as one.
-    for cuts in (sorted(rng.choice(np.arange(1, len(events)), 25, replace=False)), []):
-        batched = Reestimator(expected_segments=expected)
-        got = []
-        for batch in np.split(np.array(events, dtype=object), cuts):
-            ticks = batched.feed([tuple(event) for event in batch])
-            ticks += batched.finish_ticks() if batch[-1][0] == len(events) - 1 else []
-            for tick in ticks:
-                got += [(tick.tag, tick.suit, segment, o) for segment, o in tick.orientations()]
-                got.append((tick.tag, tick.suit, None, tick.pose()))
+    block = block_of(two_suit_events(rng))
+    reference = None
+    # One message at a time, pieces cut anywhere (ticks carried from one piece into the next), and the whole stream as one.
+    for cuts in (list(range(1, len(block))), sorted(rng.choice(np.arange(1, len(block)), 25, replace=False).tolist()), []):
+        reestimation = Reestimation(Settings(expected_segments=EXPECTED), EVENT_CHANNELS)
+        bounds = [0, *cuts, len(block)]
+        frames = [reestimation.run(block.take(slice(a, b))) for a, b in zip(bounds, bounds[1:])]
+        got = outputs_of([*frames, reestimation.finish()], [*bounds[:-1], 0])
+        if reference is None:
+            reference = got
+            assert sum(1 for _, _, segment, _ in got if segment is None) == 120
+            assert sum(1 for _, _, segment, _ in got if segment is not None) == 60 * 29
         assert got == reference
+    # Each pose goes out after its tick's samples and before the next tick's.
+    rows = [(row, suit, segment, message.t_ns) for row, suit, segment, message in reference if row is not None]
+    for position, (row, suit, segment, t_ns) in enumerate(rows):
+        if segment is None:
+            assert all(t <= t_ns for _, s, seg, t in rows[:position] if s == suit and seg is not None)
+            assert all(t > t_ns for _, s, seg, t in rows[position:] if s == suit and seg is not None)
 
 
-def test_reestimation_with_the_banks_in_a_process_of_their_own_equals_one_process(paced_recording, sessions):
+def test_reestimation_after_seeks_and_loops_is_that_of_a_fresh_run(paced_recording, sessions):
     path, _ = paced_recording
     server, client = sessions
-    alone = reestimated(server, client, path, parallel=False)
-    assert reestimated(server, client, path, parallel=True) == alone
-    assert len(alone[1]) == 150
-    # Offline too, in pieces of any size (ticks carried from one piece into the next), several submitted ahead.
-    with open_recording(path) as recording:
-        with reestimator_for(recording, parallel=False) as one:
-            reference = [(tick.tag, tick.pose(), tick.orientations()) for batch in reestimate_batches(recording, one) for tick in batch]
-        for piece, ahead in ((7, 1), (100, 5), (0, 0)):
-            with reestimator_for(recording, parallel=True) as parallel:
-                assert parallel.parallel
-                got = [(tick.tag, tick.pose(), tick.orientations()) for batch in reestimate_batches(recording, parallel, piece, ahead) for tick in batch]
-            assert [(pose, orientations) for _, pose, orientations in got] == [(pose, orientations) for _, pose, orientations in reference]
-    assert [pose for _, pose, _ in reference] == alone[1]
-
-
-def test_parallel_reestimation_after_seeks_and_loops_is_that_of_a_fresh_run(paced_recording, sessions):
-    """Pieces submitted ahead and dropped by a seek or a loop leave no trace in what follows."""
-    path, _ = paced_recording
-    server, client = sessions
-    reference = reestimated(server, client, path, parallel=False)[1]
+    reference = reestimated(server, client, path)[1]
     collector = Collector(client, "margsuit/suit0/pose")
     commands = bus.publisher(client, bus.control_key("command"))
     stop = threading.Event()
-    with Replayer(server, path, speed=0.0, loop=True, reestimate=True, parallel=True) as replayer:
+    with Replayer(server, path, speed=0.0, loop=True, reestimate=True) as replayer:
         thread = threading.Thread(target=replayer.run, args=(stop,))
         thread.start()
         try:
@@ -432,16 +447,6 @@ def test_parallel_reestimation_after_seeks_and_loops_is_that_of_a_fresh_run(pace
     assert len(whole) >= 2 and all(run == reference for run in whole)
     assert all(run == reference[: len(run)] for run in runs[1:] if run[0].t_ns == reference[0].t_ns)
     assert any(run[0].t_ns >= reference[0].t_ns + 600_000_000 for run in runs)  # the seek to 0.7 s
-
-
-def test_a_bank_process_that_ends_is_a_clear_error():
-    events = two_suit_events(np.random.default_rng(5))
-    with Reestimator(expected_segments={"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}}, parallel=True) as reestimator:
-        assert reestimator.feed(events[:300])
-        reestimator._banks._process.kill()
-        reestimator._banks._process.join()
-        with pytest.raises(RuntimeError, match="filter bank process ended"):
-            reestimator.feed(events[300:])
 
 
 def test_reestimation_on_a_schedule_equals_as_fast_as_possible(paced_recording, sessions):
@@ -555,29 +560,28 @@ def test_reestimation_places_the_root_as_recorded_unless_told(tmp_path):
     record(path, [(key, m) for key, m in simulated_messages(40, seed=9) if "/imu/" in key],
            {"configuration": {"filter_name": "marins", "root": "fixed"}})
     body = BodyModel.from_height(1.75)
-    with open_recording(path) as recording:
-        fixed = [tick for batch in reestimate_batches(recording, reestimator_for(recording)) for tick in batch]
-    with open_recording(path) as recording:
-        feet = [tick for batch in reestimate_batches(recording, reestimator_for(recording, root="feet")) for tick in batch]
+    fixed = [pose for _, pose in all_poses(offline_frames(path))]
+    feet = [pose for _, pose in all_poses(offline_frames(path, root="feet"))]
     assert len(fixed) == len(feet) == 40
-    assert all(np.array_equal(tick.positions[0], body.reference_root) for tick in fixed)
-    points = contact_points(foot_points(body), quaternion.to_matrix_unit(np.stack([t.q_E_B for t in feet])),
-                            np.stack([t.positions - t.positions[0] for t in feet]))
-    floor = np.stack([t.positions[0, 2] for t in feet]) + points[..., 2].min(axis=-1)
+    assert all(np.array_equal(pose.positions[0], body.reference_root) for pose in fixed)
+    positions = np.array([pose.positions for pose in feet])
+    points = contact_points(foot_points(body), quaternion.to_matrix_unit(np.array([pose.q for pose in feet])), positions - positions[:, :1])
+    floor = positions[:, 0, 2] + points[..., 2].min(axis=-1)
     np.testing.assert_allclose(floor, 0.0, atol=1e-9)
     with pytest.raises(UserError, match="root"):
-        Reestimator(root="floating")
+        Settings(root="floating")
 
 
 def test_a_recorded_calibration_from_a_pose_puts_the_avatar_back_at_the_origin():
     """As live: an N-pose (a still pose) recentres the avatar; the foot contact starts again there."""
-    rng = np.random.default_rng(3)
-    events = two_suit_events(rng)
-    reestimator = Reestimator(expected_segments={"suit0": set(SEGMENTS), "suit1": set(SEGMENTS) - {"head"}})
-    at = next(position for position, _, index, _ in events if index == CALIBRATION)
-    before = reestimator.feed(events[:at]) + reestimator.finish_ticks()
-    after = reestimator.feed(events[at:]) + reestimator.finish_ticks()
-    moved = [tick for tick in before if tick.suit == "suit1"][-1].positions[0, :2]
-    first = [tick for tick in after if tick.suit == "suit1"][0].positions[0, :2]
+    events = two_suit_events(np.random.default_rng(3))
+    block = block_of(events)
+    at = next(row for row, (key, _) in enumerate(events) if key.endswith("/calibration"))
+    reestimation = Reestimation(Settings(expected_segments=EXPECTED), EVENT_CHANNELS)
+    before = reestimation.run(block.take(slice(0, at)))
+    after = reestimation.run(block.take(slice(at, len(block))))
+    suit1 = [row for row in range(before.pose_count) if before.suits[before.pose_suit[row]] == "suit1"]
+    moved = before.positions[suit1[-1], 0, :2]
+    first = after.positions[next(row for row in range(after.pose_count) if after.suits[after.pose_suit[row]] == "suit1"), 0, :2]
     assert np.linalg.norm(moved) > 1e-6  # the simulated wearer's sway had moved it
     assert np.array_equal(first, np.zeros(2))

@@ -36,6 +36,7 @@ from margsuit.server.transport.messages import (
     Pose,
 )
 from margsuit.skeleton.body import BodyModel
+from margsuit.skeleton.defaults import DEFAULT_ROOT, default_body
 from margsuit.skeleton.calibration import (
     Calibration,
     CalibrationError,
@@ -130,14 +131,14 @@ class PoseService:
         calibration: Calibration | None = None,
         calibrate_at_start: str | None = None,
         calibration_path: str | None = None,
-        root: str = "feet",
+        root: str = DEFAULT_ROOT,
     ):
         if root not in ROOTS:
             raise ValueError(f"root must be one of {', '.join(ROOTS)}, got {root!r}")
         self.session = session
         self.root = root
         self.calibration_path = calibration_path
-        self.body = body or BodyModel.from_height(1.75)
+        self.body = body or default_body()
         self.initial_calibration = calibration or Calibration.identity()
         self.calibrate_at_start = calibrate_at_start
         self.suits: dict[str, _Suit] = {}
