@@ -28,7 +28,7 @@ def chunked(tmp_path_factory):
         chunks = recording.contents.chunks
         assert len(chunks) >= 4
         # messages per chunk, by topic
-        per_chunk = [[recording.contents.channels[c].topic for c, _, _, _ in batch] for batch in recording.batches()]
+        per_chunk = [[recording.contents.channels[c].topic for c in block.channel.tolist()] for block in recording.blocks()]
     return path, chunks, per_chunk
 
 

@@ -460,47 +460,35 @@ def test_reader_copes_with_a_file_cut_anywhere(recorded, tmp_path):
         previous = count
 
 
-def test_batches_hold_the_messages_of_each_chunk_as_the_standard_reader_sees_them(tmp_path):
-    path = str(tmp_path / "chunks.mcap")
-    items = [(key, m) for key, m in simulated_messages(250) if "/imu/" in key or "/pose" in key]
-    record(path, items)  # paced: 2.5 s, so several one-second chunks
+def flat(blocks) -> list:
+    """(channel, log time, publish time, sequence, data) of every message of MessageBlocks."""
+    return [(c, log, publish, sequence, block.data[a:b])
+            for block in blocks
+            for c, log, publish, sequence, a, b in zip(block.channel.tolist(), block.log_time.tolist(), block.publish_time.tolist(),
+                                                       block.sequence.tolist(), block.start.tolist(), block.end.tolist())]
+
+
+def test_blocks_hold_each_chunks_messages_as_the_standard_reader_sees_them_by_the_index_or_by_walking_the_chunk(tmp_path):
+    path = str(tmp_path / "blocks.mcap")
+    record(path, [(key, m) for key, m in simulated_messages(250) if "/imu/" in key or "/pose" in key])  # paced: 2.5 s, several chunks
     with open(path, "rb") as stream:
-        standard = [
-            (channel.topic, message.log_time, message.publish_time, message.data)
-            for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False)
-        ]
+        standard = [(channel.id, message.log_time, message.publish_time, message.sequence, message.data)
+                    for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False)]
     with open_recording(path) as recording:
-        batches = list(recording.batches())
+        blocks = list(recording.blocks())
+        assert flat(blocks) == standard and len(standard) == recording.contents.message_count
+        assert len(blocks) == len(recording.contents.chunks) >= 3
         channels = recording.contents.channels
-        ours = [(channels[c].topic, log, publish, data) for batch in batches for c, log, publish, data in batch]
-        assert len(batches) == len(recording.contents.chunks) >= 3
-        assert [tuple(m)[3:] for m in recording.messages()] == [(log, publish, data) for _, log, publish, data in ours]
+        assert [(m.topic, m.log_time, m.publish_time, m.data) for m in recording.messages()] == [
+            (channels[c].topic, log, publish, data) for c, log, publish, _, data in standard
+        ]
         # From a chunk's offset on: that chunk's messages and all after it.
-        middle = recording.contents.chunks[len(batches) // 2]
-        tail = [m for batch in recording.batches(middle.offset) for m in batch]
-        assert tail == [m for batch in batches[len(batches) // 2 :] for m in batch]
+        middle = recording.contents.chunks[len(blocks) // 2]
+        assert flat(recording.blocks(middle.offset)) == flat(blocks[len(blocks) // 2 :])
         # Only the channels asked for.
         pose = next(c for c, channel in channels.items() if channel.topic.endswith("/pose"))
-        assert [m for batch in recording.batches(channels={pose}) for m in batch] == [m for batch in batches for m in batch if m[0] == pose]
-    assert ours == standard
-
-
-def test_blocks_hold_the_batches_messages_by_the_index_or_by_walking_the_chunk(tmp_path):
-    path = str(tmp_path / "blocks.mcap")
-    record(path, [(key, m) for key, m in simulated_messages(120) if "/imu/" in key or "/pose" in key])
-
-    def flat(blocks) -> list:
-        return [(int(c), int(log), int(publish), block.data[a:b])
-                for block in blocks for c, log, publish, a, b in zip(block.channel, block.log_time, block.publish_time, block.start, block.end)]
-
-    with open_recording(path) as recording:
-        batches = [m for batch in recording.batches() for m in batch]
-        assert flat(recording.blocks()) == batches and len(batches) == recording.contents.message_count
-        pose = next(c for c, channel in recording.contents.channels.items() if channel.topic.endswith("/pose"))
-        assert flat(recording.blocks(channels={pose})) == [m for m in batches if m[0] == pose]
-        middle = recording.contents.chunks[len(recording.contents.chunks) // 2]
-        assert flat(recording.blocks(middle.offset)) == [m for batch in recording.batches(middle.offset) for m in batch]
-        assert [block.payloads() for block in recording.blocks()] == [[m[3] for m in batch] for batch in recording.batches()]
+        assert flat(recording.blocks(channels={pose})) == [m for m in standard if m[0] == pose]
+        assert [block.payloads() for block in recording.blocks()] == [[m[4] for m in flat([block])] for block in blocks]
         first = recording.contents.chunks[0].offset
     data = bytearray(open(path, "rb").read())
     # A chunk whose message indexes are cut off (the file ends right after it) is walked.
@@ -509,7 +497,7 @@ def test_blocks_hold_the_batches_messages_by_the_index_or_by_walking_the_chunk(t
     cut.write_bytes(bytes(data[: first + 9 + length]))
     with open_recording(cut) as recording:
         walked = flat(recording.blocks())
-        assert walked == [m for batch in recording.batches() for m in batch] == batches[: len(walked)] and walked
+        assert walked == standard[: len(walked)] and walked
     # An index entry that points elsewhere than at a message: the chunk is walked too.
     index = first + 9 + length
     assert data[index] == 0x07  # the chunk's first MessageIndex record
@@ -518,7 +506,7 @@ def test_blocks_hold_the_batches_messages_by_the_index_or_by_walking_the_chunk(t
     damaged = tmp_path / "damaged_index.mcap"
     damaged.write_bytes(bytes(data))
     with open_recording(damaged) as recording:
-        assert flat(recording.blocks()) == batches
+        assert flat(recording.blocks()) == standard
 
 
 def test_a_complete_file_opens_from_its_summary_as_from_its_records(recorded, tmp_path):

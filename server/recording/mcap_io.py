@@ -100,6 +100,12 @@ class MessageBlock:
             self._publish_time = np.frombuffer(self.data, dtype=np.uint8)[at[:, None] + np.arange(8)].copy().view("<u8").reshape(-1).astype(np.int64)
         return self._publish_time
 
+    @property
+    def sequence(self) -> np.ndarray:
+        """(n,) int64 message sequence numbers (read from the heads)."""
+        at = self.start - _SEQUENCE_FROM_END
+        return np.frombuffer(self.data, dtype=np.uint8)[at[:, None] + np.arange(4)].copy().view("<u4").reshape(-1).astype(np.int64)
+
     def __len__(self) -> int:
         return len(self.channel)
 
@@ -219,27 +225,6 @@ class McapFile:
             self.path, record_offset, damage.length, reason, span,
         )
 
-    def _records(self, offset: int, progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
-        """(offset, record) from ``offset`` on, chunks broken up (damaged ones skipped); stops at a cut record."""
-        for record_offset, opcode, body in self._top_level(offset, progress):
-            if opcode == Opcode.CHUNK:
-                data = _open_chunk(body)
-                if data is None:
-                    self._skip_damaged(record_offset, body)
-                    continue
-                yield record_offset, data[0]
-                yield from ((record_offset, record) for record in _chunk_records(data[1]))
-                continue
-            if opcode not in _WANTED_RECORDS:
-                continue
-            yield record_offset, self._parse_or_fail(opcode, body, record_offset)
-
-    def records(self, progress: Callable[[int], None] | None = None) -> Iterator[Any]:
-        """Every readable record from the start (Schema, Channel, Message, Metadata), chunks opened."""
-        for _offset, record in self._records(len(MAGIC), progress):
-            if not isinstance(record, (Chunk, _Footer)):
-                yield record
-
     def _remember(self, record: Any, contents: Contents) -> None:
         if isinstance(record, Schema):
             contents.schemas[record.id] = record
@@ -340,36 +325,6 @@ class McapFile:
         self.contents = contents
         return contents
 
-    def batches(
-        self,
-        offset: int | None = None,
-        progress: Callable[[int], None] | None = None,
-        channels: Container[int] | None = None,
-    ) -> Iterator[list[tuple[int, int, int, bytes]]]:
-        """The messages from ``offset`` (a ChunkMark offset; default the start) as lists of
-        (channel id, log_time, publish_time, data), one list per chunk, in file order; only
-        those of ``channels`` (ids) when given.
-
-        Channels and schemas met on the way are added to ``contents`` (a scan has seen them all).
-        """
-        remember = lambda record: self._remember(record, self.contents)  # noqa: E731
-        for record_offset, opcode, body in self._top_level(len(MAGIC) if offset is None else offset, progress):
-            if opcode == Opcode.CHUNK:
-                opened = _open_chunk(body)
-                if opened is None:
-                    self._skip_damaged(record_offset, body)
-                    continue
-                batch: list[tuple[int, int, int, bytes]] = []
-                _chunk_messages(opened[1], batch.append, remember, channels)
-                if batch:
-                    yield batch
-            elif opcode == Opcode.MESSAGE:
-                record = self._parse_or_fail(opcode, body, record_offset)
-                if channels is None or record.channel_id in channels:
-                    yield [(record.channel_id, record.log_time, record.publish_time, record.data)]
-            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-                remember(self._parse_or_fail(opcode, body, record_offset))
-
     def blocks(
         self,
         offset: int | None = None,
@@ -419,23 +374,21 @@ class McapFile:
         topics: Callable[[str], bool] | None = None,
         progress: Callable[[int], None] | None = None,
     ) -> Iterator[RecordedMessage]:
-        """Messages in file order from ``offset`` (a ChunkMark offset; default the start)."""
+        """Messages in file order from ``offset`` (a ChunkMark offset; default the start), one object
+        each (``blocks`` is the fast way): those whose topic ``topics`` accepts."""
         channels = self.contents.channels
         schemas = self.contents.schemas
-        heads: dict[int, tuple[str, str, str] | None] = {}  # channel id -> (topic, encoding, schema name), None: not wanted
-        for batch in self.batches(offset, progress):
-            for channel_id, log_time, publish_time, data in batch:
-                head = heads.get(channel_id, _UNKNOWN)
-                if head is _UNKNOWN:
-                    channel = channels.get(channel_id)
-                    if channel is None:
-                        continue  # not (yet) defined: skipped, as a reader must
-                    schema = schemas.get(channel.schema_id)
-                    wanted = topics is None or topics(channel.topic)
-                    head = (channel.topic, channel.message_encoding, schema.name if schema is not None else "") if wanted else None
-                    heads[channel_id] = head
-                if head is not None:
-                    yield RecordedMessage(head[0], head[1], head[2], log_time, publish_time, data)
+        wanted = None
+        if topics is not None:
+            wanted = {channel_id for channel_id, channel in channels.items() if topics(channel.topic)}
+        for block in self.blocks(offset, progress, wanted):
+            payloads = block.payloads()
+            for channel_id, log_time, publish_time, data in zip(block.channel.tolist(), block.log_time.tolist(), block.publish_time.tolist(), payloads):
+                channel = channels.get(channel_id)
+                if channel is None:
+                    continue  # not defined: skipped, as a reader must
+                schema = schemas.get(channel.schema_id)
+                yield RecordedMessage(channel.topic, channel.message_encoding, schema.name if schema is not None else "", log_time, publish_time, data)
 
 
 def _indexed_messages(index: Any) -> int:
@@ -446,8 +399,6 @@ def _indexed_messages(index: Any) -> int:
     return entries // 16 if entries % 16 == 0 else -1
 
 
-_UNKNOWN = object()
-_WANTED_RECORDS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA, Opcode.FOOTER})
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _MESSAGE_RECORD = struct.Struct("<QHIQQ")  # a message record after its opcode: length, channel, sequence, times
 _LENGTH = struct.Struct("<Q")
@@ -460,6 +411,7 @@ _HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"),
 _LOG_HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8")])
 _PUBLISH_AT = _LOG_HEAD_DTYPE.itemsize  # where a message record's publish time starts
 _PUBLISH_FROM_END = _HEAD_DTYPE.itemsize - _PUBLISH_AT  # ... counted back from where its data starts
+_SEQUENCE_FROM_END = _HEAD_DTYPE.itemsize - _HEAD_DTYPE.fields["sequence"][1]
 _INDEX_HEAD = struct.Struct("<HI")  # a MessageIndex record: channel id, byte length of its (log_time, offset) entries
 
 
@@ -561,33 +513,6 @@ def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
         return None
 
 
-def _chunk_messages(
-    data: bytes,
-    add: Callable[[tuple[int, int, int, bytes]], None],
-    remember: Callable[[Any], None],
-    channels: Container[int] | None = None,
-) -> None:
-    """``add((channel id, log_time, publish_time, data))`` for every message of a decompressed chunk
-    (of ``channels`` only, when given); ``remember(record)`` for its schemas and channels. One
-    struct unpack per message, no record objects."""
-    unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
-    head, message_head = _RECORD_HEAD.size, _RECORD_HEAD.size + _MESSAGE_HEAD.size
-    position, end = 0, len(data)
-    while position + head <= end:
-        opcode = data[position]
-        if opcode == _MESSAGE_OPCODE:
-            length, channel_id, _sequence, log_time, publish_time = unpack_message(data, position + 1)
-            body_end = position + head + length
-            if channels is None or channel_id in channels:
-                add((channel_id, log_time, publish_time, data[position + message_head : body_end]))
-        else:
-            (length,) = unpack_length(data, position + 1)
-            body_end = position + head + length
-            if opcode in _SCHEMA_OR_CHANNEL:
-                remember(_parse(opcode, data[position + head : body_end]))
-        position = body_end
-
-
 def _scan_chunk(data: bytes, remember: Callable[[Any], None]) -> tuple[int, int, int]:
     """(message count, first and last log_time) of a decompressed chunk, message heads only."""
     unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
@@ -626,28 +551,6 @@ def _decompress(chunk: Chunk) -> bytes:
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise ValueError("chunk CRC mismatch")
     return data
-
-
-def _chunk_records(data: bytes) -> Iterator[Any]:
-    """The records inside a decompressed chunk, one at a time (messages parsed by hand: fast)."""
-    view = memoryview(data)
-    position, end = 0, len(data)
-    while position + _RECORD_HEAD.size <= end:
-        opcode, length = _RECORD_HEAD.unpack_from(view, position)
-        position += _RECORD_HEAD.size
-        body_end = position + length
-        if opcode == Opcode.MESSAGE:
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(view, position)
-            yield Message(
-                channel_id=channel_id,
-                sequence=sequence,
-                log_time=log_time,
-                publish_time=publish_time,
-                data=bytes(view[position + _MESSAGE_HEAD.size : body_end]),
-            )
-        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-            yield _parse(opcode, bytes(view[position:body_end]))
-        position = body_end
 
 
 def _parse(opcode: int, body: bytes) -> Any:

@@ -83,7 +83,7 @@ def repair(path: str, output: str, recording: McapFile | None = None) -> RepairR
         )
 
 
-def _copy(recording, stream) -> tuple[int, int]:
+def _copy(recording: McapFile, stream) -> tuple[int, int]:
     """Write every readable message of ``recording`` (with its schema, channel and the metadata)
     as a finished MCAP file to ``stream``; returns (messages, channels)."""
     writer = Writer(stream, compression=CompressionType.ZSTD)
@@ -92,41 +92,29 @@ def _copy(recording, stream) -> tuple[int, int]:
     channel_ids: dict[int, int] = {}
     for name, values in recording.contents.metadata.items():
         writer.add_metadata(name, values)
+    channels, schemas = recording.contents.channels, recording.contents.schemas
     count = 0
-    for message in _messages_with_channels(recording):
-        channel, schema, record = message
-        if channel.id not in channel_ids:
-            schema_id = 0
-            if schema is not None:
-                if schema.id not in schema_ids:
-                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                schema_id = schema_ids[schema.id]
-            channel_ids[channel.id] = writer.register_channel(
-                channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
-            )
-        writer.add_message(channel_ids[channel.id], record.log_time, record.data, record.publish_time, record.sequence)
-        count += 1
+    for block in recording.blocks():
+        for channel_id, log_time, publish_time, sequence, data in zip(
+            block.channel.tolist(), block.log_time.tolist(), block.publish_time.tolist(), block.sequence.tolist(), block.payloads()
+        ):
+            if channel_id not in channel_ids:
+                channel = channels.get(channel_id)
+                if channel is None:
+                    continue  # a message of a channel never defined: no reader could decode it
+                schema_id = 0
+                schema = schemas.get(channel.schema_id)
+                if schema is not None:
+                    if schema.id not in schema_ids:
+                        schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                    schema_id = schema_ids[schema.id]
+                channel_ids[channel_id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id, dict(channel.metadata))
+            writer.add_message(channel_ids[channel_id], log_time, data, publish_time, sequence)
+            count += 1
     writer.finish()
     stream.flush()
     os.fsync(stream.fileno())
     return count, len(channel_ids)
-
-
-def _messages_with_channels(recording):
-    """(channel, schema, Message record) of every readable message, in file order."""
-    from mcap.records import Channel, Message, Schema
-
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    for record in recording.records():
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is not None:
-                yield channel, schemas.get(channel.schema_id), record
 
 
 def free_backup_name(base: str) -> str:
