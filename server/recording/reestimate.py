@@ -487,7 +487,7 @@ class Reestimation:
             flat, t_ns, seq, mag_valid = np.zeros((0, 9)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
         dt, restarted = _intervals(state, segment, t_ns)
         tick_of, tick_t, closes = _ticks(state, t_ns.tolist(), segment.tolist(), sample_rows.tolist())
-        q, rate, trace = self._filter(state.bank, segment, flat, dt, mag_valid, tick_of)
+        q, rate, trace = self._filter(state.bank, segment, flat, dt, mag_valid)
         # Each tick's sensor orientations: the latest of every segment up to its last sample.
         ticks = len(tick_t)
         latest = np.full((ticks, len(SEGMENTS)), -1, dtype=np.int64)
@@ -524,19 +524,16 @@ class Reestimation:
         )
         return columns
 
-    def _filter(self, bank: Any, segment: np.ndarray, flat: np.ndarray, dt: np.ndarray, mag_valid: np.ndarray, tick_of: np.ndarray):
-        """Every row through the bank, in order: one bank.update per tick (each holds a segment at most once)."""
+    def _filter(self, bank: Any, segment: np.ndarray, flat: np.ndarray, dt: np.ndarray, mag_valid: np.ndarray):
+        """Every row through the bank in one call: rows run in order, a segment's later rows after its earlier ones."""
         count = len(segment)
-        q, rate, trace = np.empty((count, 4)), np.empty((count, 3)), np.empty(count)
         if not count:
-            return q, rate, trace
+            return np.empty((0, 4)), np.empty((0, 3)), np.empty(0)
         gyr, acc, mag = (np.ascontiguousarray(flat[:, a : a + 3]) for a in (0, 3, 6))
-        bounds = [0, *(np.flatnonzero(tick_of[1:] != tick_of[:-1]) + 1).tolist(), count]
         started = time.perf_counter()
-        for a, b in zip(bounds, bounds[1:]):
-            q[a:b], rate[a:b], trace[a:b] = bank.update(segment[a:b], gyr[a:b], acc[a:b], mag[a:b], dt[a:b], mag_valid[a:b])
+        out = bank.update(segment, gyr, acc, mag, dt, mag_valid)
         self.bank_s += time.perf_counter() - started
-        return q, rate, trace
+        return out
 
     def _postures(self, state: _Suit, t_ns: list[int], afters: list[int], q_E_S, present, calibrations: list, contacts: list) -> dict[str, np.ndarray]:
         """The poses of completed ticks (their sensor orientations and calibrations), numbered on."""
