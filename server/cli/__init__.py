@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay", "republish a recorded MCAP session on the bus"),
     "export": ("export", "export a recording to CSV or BVH"),
     "estimate": ("estimate", "run a filter over a CSV recording of one sensor"),
+    "reestimate": ("reestimate", "a recording with its orientations and poses computed again from the raw samples"),
     "worker": ("worker", "an estimator worker that joins a pool"),
     "bench": ("bench", "the performance benchmark"),
     "emulate": ("emulate", "a serial hub emulator writing the wire protocol to a port"),

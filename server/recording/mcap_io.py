@@ -619,3 +619,146 @@ def _jsonable(value: Any) -> Any:
     if hasattr(value, "to_dict"):
         return value.to_dict()
     raise TypeError(f"metadata value of type {type(value).__name__} is not JSON")
+
+
+# -- writing ---------------------------------------------------------------------------------------
+
+
+def message_records(channel: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray, payloads: list[bytes]) -> list[bytes]:
+    """Whole MCAP message records (sequence 0) of the payloads, their heads built in one pass."""
+    count = len(payloads)
+    if not count:
+        return []
+    heads = np.zeros(count, dtype=_HEAD_DTYPE)
+    heads["opcode"] = _MESSAGE_OPCODE
+    heads["length"] = np.fromiter(map(len, payloads), dtype=np.int64, count=count) + _MESSAGE_HEAD.size
+    heads["channel"], heads["log_time"], heads["publish_time"] = channel, log_time, publish_time
+    raw = heads.tobytes()
+    size = _HEAD_DTYPE.itemsize
+    return [raw[row * size : row * size + size] + payload for row, payload in enumerate(payloads)]
+
+
+def block_records(block: MessageBlock, rows: np.ndarray) -> list[bytes]:
+    """The whole message records (head and data, as they lie in the chunk) of a block's ``rows``."""
+    data = block.data
+    return [data[a:b] for a, b in zip((block.start[rows] - _HEAD_DTYPE.itemsize).tolist(), block.end[rows].tolist())]
+
+
+class ChunkWriter:
+    """A finished MCAP file (header, chunks with their message indexes, summary with statistics,
+    chunk and metadata indexes, footer) written from whole message records, a chunk at a call:
+    for tools that copy most of a recording's records as they are and add a few of their own.
+    Schemas and channels go out as records of their own before the chunks that use them."""
+
+    def __init__(self, stream: Any, library: str, level: int = 3):
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
+
+        self._stream = stream
+        self._builder = RecordBuilder
+        self._compressor = zstandard.ZstdCompressor(level=level)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._metadata_indexes: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}
+        self.messages = 0
+        self._first: int | None = None
+        self._last: int | None = None
+        self._position = 0
+        self._write(MAGIC)
+        self._record(Header(profile="", library=library))
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._position += len(data)
+
+    def _record(self, record: Any) -> int:
+        """Write one record; returns its length."""
+        builder = self._builder()
+        record.write(builder)
+        data = builder.end()
+        self._write(data)
+        return len(data)
+
+    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
+        schema = Schema(id=schema_id, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._record(schema)
+
+    def add_channel(self, channel_id: int, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> None:
+        channel = Channel(id=channel_id, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=dict(metadata or {}))
+        self._channels.append(channel)
+        self._record(channel)
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        from mcap.records import MetadataIndex
+
+        offset = self._position
+        length = self._record(Metadata(name=name, metadata=dict(values)))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def write_chunk(self, channel: np.ndarray, log_time: np.ndarray, records: list[bytes]) -> None:
+        """One chunk of whole message records (in the order given), with a message index per channel."""
+        from mcap.records import ChunkIndex, MessageIndex
+
+        if not records:
+            return
+        lengths = np.fromiter(map(len, records), dtype=np.int64, count=len(records))
+        offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        data = b"".join(records)
+        compressed = self._compressor.compress(data)
+        start, end = int(log_time.min()), int(log_time.max())
+        chunk_offset = self._position
+        chunk_length = self._record(
+            Chunk(compression="zstd", data=compressed, message_start_time=start, message_end_time=end,
+                  uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+        )  # fmt: skip
+        index_start = self._position
+        index_offsets: dict[int, int] = {}
+        order = np.argsort(channel, kind="stable")
+        ids, firsts = np.unique(channel[order], return_index=True)
+        for channel_id, a, b in zip(ids.tolist(), firsts.tolist(), [*firsts[1:].tolist(), len(order)]):
+            rows = order[a:b]
+            index_offsets[channel_id] = self._position
+            self._record(MessageIndex(channel_id=channel_id, records=list(zip(log_time[rows].tolist(), offsets[rows].tolist()))))
+            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(rows)
+        self._chunk_indexes.append(
+            ChunkIndex(message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset, chunk_length=chunk_length,
+                       message_index_offsets=index_offsets, message_index_length=self._position - index_start,
+                       compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data))
+        )  # fmt: skip
+        self.messages += len(records)
+        self._first = start if self._first is None else min(self._first, start)
+        self._last = end if self._last is None else max(self._last, end)
+
+    def finish(self) -> None:
+        """The data end, the summary and the footer."""
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self._record(DataEnd(data_section_crc=0))
+        summary_start = self._position
+        groups = []
+
+        def group(opcode: int, records: list) -> None:
+            if records:
+                begin = self._position
+                for record in records:
+                    self._record(record)
+                groups.append(SummaryOffset(group_opcode=opcode, group_start=begin, group_length=self._position - begin))
+
+        statistics = Statistics(
+            message_count=self.messages, schema_count=len(self._schemas), channel_count=len(self._channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self._first or 0, message_end_time=self._last or 0, channel_message_counts=dict(self._counts),
+        )  # fmt: skip
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [statistics])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        summary_offset_start = self._position
+        for offset in groups:
+            self._record(offset)
+        self._record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=0))
+        self._write(MAGIC)

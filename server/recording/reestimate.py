@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -57,6 +58,9 @@ class Settings:
     recorded_calibration: dict[str, Any] | None = None  # the recording's metadata ``calibration``, in force at its start
     expected_segments: dict[str, frozenset[int]] = field(default_factory=dict)  # suit -> segments of its imu channels
     root: str = DEFAULT_ROOT  # skeleton.posture.ROOTS
+    # (suit, segment indices (n,), samples (n, 9): gyr, acc, mag) -> the samples the filters get
+    # (a sensor calibration); None: as recorded
+    correct_samples: Any = None
 
     def __post_init__(self) -> None:
         from margsuit.skeleton.posture import ROOTS
@@ -485,6 +489,8 @@ class Reestimation:
             mag_valid = np.fromiter((s.mag is not None and not s.flags & messages.FLAG_MAG_INVALID for s in samples), dtype=bool, count=count)
         else:
             flat, t_ns, seq, mag_valid = np.zeros((0, 9)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool)
+        if self.settings.correct_samples is not None and count:
+            flat = np.asarray(self.settings.correct_samples(name, segment, flat), dtype=float).reshape(count, 9)
         dt, restarted = _intervals(state, segment, t_ns)
         tick_of, tick_t, closes = _ticks(state, t_ns.tolist(), segment.tolist(), sample_rows.tolist())
         q, rate, trace = self._filter(state.bank, segment, flat, dt, mag_valid)
@@ -638,3 +644,177 @@ def _ticks(state: _Suit, t_ns: list[int], segment: list[int], positions: list[in
     else:
         state.open_t_ns, state.open_segments = tick_t[current], segments
     return tick_of, tick_t, closes
+
+
+# -- a re-estimated recording as a file ------------------------------------------------------------
+
+DERIVED_STREAMS = ("orientation", "pose")
+METADATA_NAME = "reestimation"  # the metadata record that says with what a file was re-estimated
+
+
+@dataclass(frozen=True)
+class FileReport:
+    """What ``reestimate_file`` wrote."""
+
+    source: str
+    output: str
+    suits: list[str]
+    kept: int  # messages copied as they were (raw streams, status, controls, ...)
+    orientations: int
+    poses: int
+    duration_s: float  # of the recording
+    complete: bool  # the source had its summary and footer
+    damaged: int  # damaged chunks or records of the source that were skipped
+
+
+def _derived(topic: str, suits: set[str]) -> bool:
+    """A re-estimated suit's recorded orientation, pose or Foxglove transforms (made from its poses)."""
+    parts = topic.split("/")
+    if len(parts) >= 3 and parts[0] == "margsuit" and parts[1] in suits and parts[2] in DERIVED_STREAMS:
+        return True
+    return len(parts) == 3 and parts[0] == "" and parts[1] in suits and parts[2] == "tf"
+
+
+def reestimate_file(
+    source: str,
+    output: str,
+    filter_name: str | None = None,
+    calibration_path: str | None = None,
+    root: str | None = None,
+    progress: Any = None,
+    correct_samples: Any = None,
+    sensor_calibration_path: str | None = None,
+) -> FileReport:
+    """Write ``output``: ``source`` with its raw streams and metadata as they were and every suit's
+    orientations and poses computed again (the Foxglove transforms of the old poses left out), and a
+    ``reestimation`` metadata record saying with what. ``progress(offset)`` as the source is read.
+    The caller writes to a temporary name and renames it (the file is complete only at the end)."""
+    import dataclasses
+
+    import margsuit
+    from margsuit.server.recording.mcap_io import ChunkWriter, block_records, message_records, metadata_record, open_recording
+
+    calibration = None
+    if calibration_path is not None:
+        from margsuit.skeleton.calibration import Calibration
+
+        calibration = Calibration.from_toml(calibration_path)
+    with open_recording(source) as recording:
+        contents = recording.contents
+        settings = settings_of(recording, filter_name, calibration, root)
+        if correct_samples is not None:
+            settings = dataclasses.replace(settings, correct_samples=correct_samples)
+        suits = set(settings.expected_segments)
+        if not suits:
+            raise UserError(f"{source} holds no raw imu streams to re-estimate")
+        try:
+            stream = open(output, "wb")  # noqa: SIM115 - closed below
+        except OSError as error:
+            raise UserError(f"cannot write {output}: {error.strerror or error}") from None
+        with stream:
+            writer = ChunkWriter(stream, f"margsuit {margsuit.__version__} reestimate")
+            for name, values in contents.metadata.items():
+                if name != METADATA_NAME:
+                    writer.add_metadata(name, values)
+            writer.add_metadata(METADATA_NAME, metadata_record({
+                "source": os.path.abspath(source),
+                "source_bytes": recording.size,
+                "filter_name": settings.filter_name,
+                "calibration": os.path.abspath(calibration_path) if calibration_path else "as recorded",
+                "sensor_calibration": os.path.abspath(sensor_calibration_path) if sensor_calibration_path else "none",
+                "root": settings.root,
+                "body": {"height_m": settings.body.height_m, "lengths": dict(settings.body.lengths)},
+                "margsuit_version": margsuit.__version__,
+                "suits": sorted(suits),
+                "transforms": "the recorded Foxglove transforms of re-estimated suits are left out (not recomputed)",
+            }))  # fmt: skip
+            # Channels and schemas keep their ids; the re-estimated streams get channels of their own.
+            kept_channels: set[int] = set()
+            schema_ids = dict(contents.schemas)
+            written_schemas: set[int] = set()
+
+            def schema(schema_id: int) -> None:
+                if schema_id in schema_ids and schema_id not in written_schemas:
+                    found = schema_ids[schema_id]
+                    writer.add_schema(schema_id, found.name, found.encoding, found.data)
+                    written_schemas.add(schema_id)
+
+            for channel_id, channel in sorted(contents.channels.items()):
+                if not _derived(channel.topic, suits):
+                    schema(channel.schema_id)
+                    writer.add_channel(channel_id, channel.topic, channel.message_encoding, channel.schema_id, channel.metadata)
+                    kept_channels.add(channel_id)
+            next_schema = max(schema_ids, default=0) + 1
+            new_schemas = {}
+            for kind in (Orientation, Pose):
+                name = f"margsuit.{kind.__name__}"
+                data = messages.schema_of(kind)
+                found = next((i for i, known in schema_ids.items() if known.name == name and known.data == data), None)
+                if found is None:
+                    found, next_schema = next_schema, next_schema + 1
+                    writer.add_schema(found, name, "jsonschema", data)
+                    written_schemas.add(found)
+                else:
+                    schema(found)
+                new_schemas[kind] = found
+            next_channel = max(contents.channels, default=0) + 1
+            names = sorted(suits)
+            orientation_channel = np.full((len(names), len(SEGMENTS)), -1, dtype=np.int64)
+            pose_channel = np.zeros(len(names), dtype=np.int64)
+            from margsuit.server.transport import bus
+
+            for row, suit in enumerate(names):
+                for index in sorted(settings.expected_segments[suit]):
+                    writer.add_channel(next_channel, bus.orientation_key(suit, SEGMENTS[index]), "json", new_schemas[Orientation])
+                    orientation_channel[row, index], next_channel = next_channel, next_channel + 1
+                writer.add_channel(next_channel, bus.pose_key(suit), "json", new_schemas[Pose])
+                pose_channel[row], next_channel = next_channel, next_channel + 1
+
+            reestimation = Reestimation(settings, contents.channels)
+            kept = orientations = poses = 0
+            last_log = contents.start_time or 0
+            for block in recording.blocks(progress=progress):
+                frames = reestimation.run(block)
+                rows = np.flatnonzero(np.isin(block.channel, list(kept_channels)))
+                counts = _write_frames(writer, frames, block, rows, names, orientation_channel, pose_channel, block_records, message_records)
+                kept += len(rows)
+                orientations += counts[0]
+                poses += counts[1]
+                if len(block):
+                    last_log = max(last_log, int(block.log_time.max()))
+            counts = _write_frames(writer, reestimation.finish(), None, np.zeros(0, dtype=np.int64), names, orientation_channel, pose_channel,
+                                   block_records, message_records, last_log)  # fmt: skip
+            orientations += counts[0]
+            poses += counts[1]
+            writer.finish()
+            stream.flush()
+            os.fsync(stream.fileno())
+        duration = ((contents.end_time or 0) - (contents.start_time or 0)) * 1e-9
+        return FileReport(source, output, names, kept, orientations, poses, duration, contents.complete, len(recording.damaged))
+
+
+def _write_frames(writer, frames: Frames, block, rows, names, orientation_channel, pose_channel, block_records, message_records,
+                  end_log: int = 0) -> tuple[int, int]:  # fmt: skip
+    """One chunk: the block's ``rows`` as they were, each re-estimated output right after the row it follows."""
+    suit_rows = np.array([names.index(suit) for suit in frames.suits], dtype=np.int64) if frames.suits else np.zeros(0, dtype=np.int64)
+    o_after, p_after = frames.orientation_after, frames.pose_after
+    if block is not None and len(block):
+        log_of = lambda after: block.log_time[np.maximum(after, 0)]  # noqa: E731 - before row 0: its time
+    else:
+        log_of = lambda after: np.full(len(after), end_log, dtype=np.int64)  # noqa: E731
+    o_channel = orientation_channel[suit_rows[frames.orientation_suit], frames.segment] if frames.orientation_count else np.zeros(0, dtype=np.int64)
+    p_channel = pose_channel[suit_rows[frames.pose_suit]] if frames.pose_count else np.zeros(0, dtype=np.int64)
+    o_log, p_log = log_of(o_after), log_of(p_after)
+    o_publish = np.where(frames.sample_t_ns >= 0, frames.sample_t_ns, o_log)
+    p_publish = np.where(frames.pose_t_ns >= 0, frames.pose_t_ns, p_log)
+    records = (
+        (block_records(block, rows) if block is not None else [])
+        + message_records(o_channel, o_log, o_publish, frames.encoded_orientations())
+        + message_records(p_channel, p_log, p_publish, frames.encoded_poses())
+    )
+    keys = np.concatenate([rows * 3, o_after * 3 + 1, p_after * 3 + 2])
+    channel = np.concatenate([block.channel[rows] if block is not None else np.zeros(0, dtype=np.int64), o_channel, p_channel])
+    log_time = np.concatenate([block.log_time[rows] if block is not None else np.zeros(0, dtype=np.int64), o_log, p_log])
+    order = np.argsort(keys, kind="stable")
+    writer.write_chunk(channel[order], log_time[order], [records[i] for i in order.tolist()])
+    return frames.orientation_count, frames.pose_count
