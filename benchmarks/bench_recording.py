@@ -2,6 +2,7 @@
 
     python benchmarks/bench_recording.py record [--suits 8] [--rate 100] [--seconds 5]
     python benchmarks/bench_recording.py reestimate [--seconds 10] [--repeats 5]
+    python benchmarks/bench_recording.py reestimate-command [--seconds 120] [--repeats 3]
 
 ``record``: a publisher process sends, per tick, imu and orientation of 15 segments and one
 pose for every suit (pre-encoded payloads, paced at --rate) to a RecorderService in this
@@ -240,6 +241,42 @@ def bench_reestimate(seconds: float, repeats: int) -> None:
     print(f"baseline, bank.update alone for 15 sensors, one call per tick: {per_call * 1e3:.3f} ms per call = {1 / per_call / rate_hz:.1f} x real time")
 
 
+def bench_reestimate_command(seconds: float, repeats: int) -> None:
+    """``margsuit reestimate`` end to end (a process of its own, start included) on a recording of
+    one suit, beside two baselines of the same run: the process start alone (``margsuit --version``)
+    and ``margsuit repair -o`` (every message read and written again)."""
+    import subprocess
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+    from test_reestimate_cmd import raw_recording
+
+    folder = tempfile.mkdtemp()
+    path = os.path.join(folder, "suit.mcap")
+    raw_recording(path, seconds)
+    print(f"one suit, 15 sensors at 100 Hz, {seconds:g} s (imu + truth), {os.path.getsize(path) / 1e6:.1f} MB; "
+          f"{repeats} runs of each, alternating; load average {os.getloadavg()[0]:.1f} on {len(os.sched_getaffinity(0))} cores")  # fmt: skip
+    command = [sys.executable, "-m", "margsuit"]
+    modes = {
+        "margsuit reestimate IN -o OUT": [*command, "reestimate", path, "-o", os.path.join(folder, "out.mcap"), "--no-progress"],
+        "baseline: margsuit --version (the process start)": [*command, "--version"],
+        "baseline: margsuit repair IN -o OUT (read and write every message)": [*command, "repair", path, "-o", os.path.join(folder, "copy.mcap")],
+    }
+    subprocess.run(modes["margsuit reestimate IN -o OUT"], check=True, capture_output=True)  # the JIT cache is warm from here on
+    runs: dict[str, list[float]] = {label: [] for label in modes}
+    for _ in range(repeats):
+        for label, args in modes.items():
+            started = time.perf_counter()
+            subprocess.run(args, check=True, capture_output=True)
+            runs[label].append(time.perf_counter() - started)
+    for label, times in runs.items():
+        times.sort()
+        print(f"{label}: best {times[0]:.2f} s = {seconds / times[0]:.0f} x real time (median {times[len(times) // 2]:.2f} s)")
+    best = {label: times[0] for label, times in runs.items()}
+    labels = list(modes)
+    print(f"  reestimate / repair in this run: {best[labels[0]] / best[labels[2]]:.2f} x the time; "
+          f"without the process start: {(best[labels[0]] - best[labels[1]]) / (best[labels[2]] - best[labels[1]]):.2f} x")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="what", required=True)
@@ -250,11 +287,16 @@ def main() -> None:
     re = sub.add_parser("reestimate")
     re.add_argument("--seconds", type=float, default=10.0)
     re.add_argument("--repeats", type=int, default=5)
+    command = sub.add_parser("reestimate-command")
+    command.add_argument("--seconds", type=float, default=120.0)
+    command.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     if args.what == "record":
         bench_record(args.suits, args.rate, args.seconds)
-    else:
+    elif args.what == "reestimate":
         bench_reestimate(args.seconds, args.repeats)
+    else:
+        bench_reestimate_command(args.seconds, args.repeats)
 
 
 if __name__ == "__main__":

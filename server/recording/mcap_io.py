@@ -644,13 +644,21 @@ def block_records(block: MessageBlock, rows: np.ndarray) -> list[bytes]:
     return [data[a:b] for a, b in zip((block.start[rows] - _HEAD_DTYPE.itemsize).tolist(), block.end[rows].tolist())]
 
 
+def _message_index(channel_id: int, log_time: np.ndarray, offset: np.ndarray) -> bytes:
+    """A MessageIndex record: channel id, then (log time, offset in the chunk) of each message, in one pass."""
+    entries = np.empty((len(log_time), 2), dtype="<u8")
+    entries[:, 0], entries[:, 1] = log_time, offset
+    body = entries.tobytes()
+    return _RECORD_HEAD.pack(Opcode.MESSAGE_INDEX, _INDEX_HEAD.size + len(body)) + _INDEX_HEAD.pack(channel_id, len(body)) + body
+
+
 class ChunkWriter:
     """A finished MCAP file (header, chunks with their message indexes, summary with statistics,
     chunk and metadata indexes, footer) written from whole message records, a chunk at a call:
     for tools that copy most of a recording's records as they are and add a few of their own.
     Schemas and channels go out as records of their own before the chunks that use them."""
 
-    def __init__(self, stream: Any, library: str, level: int = 3):
+    def __init__(self, stream: Any, library: str, level: int = 1):
         from mcap.data_stream import RecordBuilder
         from mcap.records import Header
 
@@ -700,7 +708,7 @@ class ChunkWriter:
 
     def write_chunk(self, channel: np.ndarray, log_time: np.ndarray, records: list[bytes]) -> None:
         """One chunk of whole message records (in the order given), with a message index per channel."""
-        from mcap.records import ChunkIndex, MessageIndex
+        from mcap.records import ChunkIndex
 
         if not records:
             return
@@ -721,7 +729,7 @@ class ChunkWriter:
         for channel_id, a, b in zip(ids.tolist(), firsts.tolist(), [*firsts[1:].tolist(), len(order)]):
             rows = order[a:b]
             index_offsets[channel_id] = self._position
-            self._record(MessageIndex(channel_id=channel_id, records=list(zip(log_time[rows].tolist(), offsets[rows].tolist()))))
+            self._write(_message_index(channel_id, log_time[rows], offsets[rows]))
             self._counts[channel_id] = self._counts.get(channel_id, 0) + len(rows)
         self._chunk_indexes.append(
             ChunkIndex(message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset, chunk_length=chunk_length,
