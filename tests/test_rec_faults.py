@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from margsuit.server.transport import bus
 from margsuit.server.recording.mcap_io import open_recording
 from margsuit.server.recording.replay import Replayer
+from margsuit.skeleton.segments import SEGMENTS
 from conftest import run_on_terminal
 from test_recording import record, simulated_messages
 
@@ -44,8 +45,11 @@ def damage_chunk(path: str, offset: int, out: str) -> None:
 
 
 def csv_rows(folder) -> int:
+    """Rows of the orientation tables (<segment>.csv) in ``folder``."""
     total = 0
     for name in os.listdir(folder):
+        if not name.endswith(".csv") or name[:-4] not in SEGMENTS:
+            continue
         with open(os.path.join(folder, name), newline="") as stream:
             total += sum(1 for _ in csv.reader(stream)) - 1
     return total
@@ -60,10 +64,17 @@ def test_a_damaged_chunk_is_skipped_with_a_warning_and_everything_after_it_is_re
     expected_rows = sum(orientations) - orientations[bad]
     assert orientations[bad] > 0 and sum(orientations[bad + 1 :]) > 0
 
-    # Export: every row but those of the damaged chunk, and a warning naming it.
-    result = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress")
+    # Export: refused, naming the damage and the repair, nothing written; with --partial-ok every
+    # row but those of the damaged chunk, and the warning.
+    for format, out in (("csv", tmp_path / "csv"), ("bvh", tmp_path / "bvh")):
+        result = run_cli("export", damaged, "--format", format, "-o", str(out), "--no-progress")
+        assert result.returncode == 2, result.stderr
+        assert f"chunk at byte {chunks[bad].offset}" in result.stderr and f"margsuit repair {damaged}" in result.stderr
+        assert "--partial-ok" in result.stderr and "Traceback" not in result.stderr
+        assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
+    result = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress", "--partial-ok")
     assert result.returncode == 0, result.stderr
-    assert f"chunk at byte {chunks[bad].offset}" in result.stderr and "damaged" in result.stderr
+    assert f"chunk at byte {chunks[bad].offset}" in result.stderr and f"margsuit repair {damaged}" in result.stderr
     assert "Traceback" not in result.stderr
     assert csv_rows(tmp_path / "csv" / "suit0") == expected_rows
 
@@ -187,7 +198,7 @@ def test_export_that_cannot_write_is_one_line_and_leaves_earlier_files_as_they_w
     assert run_cli("export", path, "--format", "csv", "-o", str(out), "--no-progress").returncode == 0
     assert run_cli("export", path, "--format", "bvh", "-o", str(out), "--no-progress").returncode == 0
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert len(before) == 16  # 15 segments and the suit's BVH
+    assert len(before) == 2 * (15 + 2) + 1  # 15 segments, joints and positions, each with its sidecar, and the suit's BVH
     for format in ("csv", "bvh"):
         result = run_cli("export", path, "--format", format, "-o", str(out), "--no-progress", preexec_fn=limit_file_size(4000))
         assert result.returncode == 2, result.stderr

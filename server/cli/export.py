@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format", required=True, choices=("csv", "bvh"), help="csv: one file per segment; bvh: one per suit"
     )
     parser.add_argument("-o", "--output", required=True, metavar="PATH", help="folder (csv, bvh) or file.bvh")
+    parser.add_argument("--raw", action="store_true", help="csv: the raw imu samples too (<suit>/imu/<segment>.csv)")
+    parser.add_argument(
+        "--partial-ok", action="store_true", help="export what is readable of a recording cut short or damaged (a warning, exit 0)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -35,11 +39,14 @@ def main(args: argparse.Namespace) -> int:
     show = False if args.no_progress else None
     try:
         if args.format == "csv":
-            counts = export_csv(args.file, out, show)
-            suits = sorted({suit for suit, _ in counts})
-            print(f"wrote {len(counts)} CSV files ({sum(counts.values())} rows) for {', '.join(suits)} under {out}")
+            counts = export_csv(args.file, out, show, args.partial_ok, args.raw)
+            suits = sorted({path.relative_to(out).parts[0] for path in counts})
+            print(f"wrote {len(counts)} CSV files ({sum(counts.values())} rows, each with a .json naming its frame and units) "
+                  f"for {', '.join(suits)} under {out}")
         else:
-            targets = export_bvh(args.file, out, show)
+            if args.raw:
+                raise UserError("--raw goes with --format csv")
+            targets = export_bvh(args.file, out, show, args.partial_ok)
             for suit, target in sorted(targets.items()):
                 print(f"wrote {target} ({suit})")
     except KeyboardInterrupt:

@@ -12,6 +12,7 @@ temporary names and renamed into place at the end: an export that fails or is in
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 from collections.abc import Callable
@@ -143,42 +144,161 @@ def session_start_ns(recording: McapFile, progress: Callable[[int], None] | None
     return first
 
 
-def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> dict[tuple[str, str], int]:
-    """Write PATH/<suit>/<segment>.csv; returns the row count of each (suit, segment). All files
-    or none: on an error or Ctrl-C no partial file is left."""
+class IncompleteRecording(UserError):
+    """A recording cut short or with damaged parts, exported without --partial-ok."""
+
+
+def readable_only(recording: McapFile) -> str | None:
+    """What is missing from a recording that is cut short or damaged (a phrase), else None."""
+    contents = recording.contents
+    problems = []
+    if not contents.complete:
+        lost = max(recording.size - contents.valid_bytes, 0)
+        problems.append(f"was cut short ({lost} unreadable bytes at its end)" if lost else "was cut short (no summary or footer)")
+    if recording.damaged:
+        problems.append(f"has {len(recording.damaged)} damaged part(s) whose messages are lost (named above)")
+    return " and ".join(problems) or None
+
+
+def check_readable(recording: McapFile, partial_ok: bool) -> None:
+    """Warn of a recording cut short or damaged (with how to repair it); IncompleteRecording unless ``partial_ok``."""
+    problem = readable_only(recording)
+    if problem is None:
+        return
+    repair = f"`margsuit repair {recording.path}` makes a complete file of what is readable"
+    if not partial_ok:
+        raise IncompleteRecording(f"{recording.path} {problem}: nothing was exported; {repair}, or --partial-ok exports what is readable")
+    log.warning("%s %s: exported what is readable (%s)", recording.path, problem, repair)
+
+
+# The frames and units of the CSV tables, written beside each as <table>.json.
+TIME_COLUMN = {"name": "time_s", "unit": "s", "description": "sensor time since the session's first sample"}
+ORIENTATION_SIDECAR = {
+    "frame": "q_E_S: the orientation of the sensor frame S in the earth frame E (ENU: x east, y magnetic north, z up), "
+    "Hamilton product, scalar first, unit norm; it maps S coordinates to E",
+    "source": "the orientation stream margsuit/<suit>/orientation/<segment>",
+    "columns": [TIME_COLUMN] + [{"name": f"q{axis}", "unit": "1", "description": f"quaternion {axis}"} for axis in "wxyz"],
+}
+JOINTS_SIDECAR = {
+    "frame": "joint angles of the distal segment's long axis in the proximal segment's frame (skeleton.posture.joint_angles): "
+    "flexion forward positive (the knee: backward), abduction toward the limb's side positive",
+    "source": "the pose stream margsuit/<suit>/pose",
+}
+POSITIONS_SIDECAR = {
+    "frame": "earth frame E (ENU: x east, y magnetic north, z up); each segment's proximal joint position",
+    "source": "the pose stream margsuit/<suit>/pose",
+}
+IMU_SIDECAR = {
+    "frame": "sensor frame S (the sensor's own axes), as received; the columns margsuit estimate reads",
+    "source": "the raw stream margsuit/<suit>/imu/<segment>",
+    "columns": [TIME_COLUMN]
+    + [{"name": f"g{axis}", "unit": "rad/s", "description": f"angular rate about {axis}"} for axis in "xyz"]
+    + [{"name": f"a{axis}", "unit": "m/s^2", "description": f"specific force along {axis}"} for axis in "xyz"]
+    + [{"name": f"m{axis}", "unit": "uT", "description": f"magnetic field along {axis}; empty: none or not valid"} for axis in "xyz"],
+}
+
+
+def _joints_sidecar() -> dict[str, Any]:
+    from margsuit.skeleton.posture import ANGLE_NAMES
+
+    columns = [TIME_COLUMN] + [{"name": name, "unit": "deg", "description": name.replace("_", " ")} for name in ANGLE_NAMES]
+    return {**JOINTS_SIDECAR, "columns": columns}
+
+
+def _positions_sidecar() -> dict[str, Any]:
+    columns = [TIME_COLUMN] + [
+        {"name": f"{segment}_{axis}", "unit": "m", "description": f"{segment}'s proximal joint, {axis}"} for segment in SEGMENTS for axis in "xyz"
+    ]
+    return {**POSITIONS_SIDECAR, "columns": columns}
+
+
+class _Tables:
+    """The CSV tables of an export and their sidecars, opened on first use, all renamed into place at the end."""
+
+    def __init__(self, out_dir: str, outputs: Outputs):
+        self.out_dir, self.outputs = Path(out_dir), outputs
+        self.writers: dict[Path, Any] = {}
+        self.counts: dict[Path, int] = {}
+
+    def row(self, relative: str, sidecar: dict[str, Any], values: Any) -> None:
+        target = self.out_dir / relative
+        writer = self.writers.get(target)
+        if writer is None:
+            writer = self.writers[target] = _open_csv(target, self.outputs, [column["name"] for column in sidecar["columns"]])
+            self.counts[target] = 0
+            meta = self.outputs.open_text(target.with_suffix(".json"))
+            json.dump({"table": target.name, **sidecar}, meta, indent=2)
+            meta.write("\n")
+        writer.writerow(values)
+        self.counts[target] += 1
+
+
+def export_csv(path: str, out_dir: str, show_progress: bool | None = None, partial_ok: bool = False, raw: bool = False) -> dict[Path, int]:
+    """Write, per suit, PATH/<suit>/<segment>.csv (orientations), joints.csv (angles) and positions.csv
+    (from the pose stream), with ``raw`` imu/<segment>.csv too, each with a <table>.json sidecar
+    naming its frame and units; returns the row count of each file. All files or none: on an error
+    or Ctrl-C no partial file is left. A recording cut short or damaged: IncompleteRecording unless
+    ``partial_ok`` (then a warning)."""
+    from margsuit.skeleton.posture import ANGLE_NAMES
+
     outputs = Outputs()
+    tables = _Tables(out_dir, outputs)
     try:
         with open_recording(path) as recording:
+            if not recording.contents.complete:
+                check_readable(recording, partial_ok)  # known before reading: refused at once
             bar = Progress(recording.size, 2, "export csv", show_progress)
             try:
                 start = session_start_ns(recording, bar.pass_callback())
                 if start is None:
                     raise UserError(f"{path} holds no sensor samples to export")
-                writers: dict[tuple[str, str], Any] = {}
-                counts: dict[tuple[str, str], int] = {}
-                decode = msgspec.json.Decoder(messages.Orientation).decode
-                undecodable = 0
-                for message in recording.messages(
-                    topics=lambda topic: _sensor_topic(topic, "orientation") is not None, progress=bar.pass_callback()
-                ):
+                streams = ("orientation", "pose", "imu") if raw else ("orientation", "pose")
+                decoders = {
+                    "orientation": msgspec.json.Decoder(messages.Orientation).decode,
+                    "pose": msgspec.json.Decoder(messages.Pose).decode,
+                    "imu": msgspec.json.Decoder(messages.ImuSample).decode,
+                }
+                joints, positions = _joints_sidecar(), _positions_sidecar()
+                undecodable: dict[str, int] = {}
+                has_orientations = False
+
+                def wanted(topic: str) -> bool:
+                    parts = topic.split("/")
+                    if len(parts) not in (3, 4) or parts[0] != "margsuit" or parts[1].startswith("@") or parts[2] not in streams:
+                        return False
+                    return (len(parts) == 3) == (parts[2] == "pose")
+
+                for message in recording.messages(topics=wanted, progress=bar.pass_callback()):
                     if message.encoding != JSON_ENCODING:
                         continue
-                    suit, _, segment = _sensor_topic(message.topic)
-                    writer = writers.get((suit, segment))
-                    if writer is None:
-                        writer = writers[(suit, segment)] = _open_csv(Path(out_dir) / suit / f"{segment}.csv", outputs)
-                        counts[(suit, segment)] = 0
+                    parts = message.topic.split("/")
+                    suit, stream = parts[1], parts[2]
                     try:
-                        orientation = decode(message.data)
+                        decoded = decoders[stream](message.data)
                     except msgspec.DecodeError:
-                        undecodable += 1
+                        undecodable[stream] = undecodable.get(stream, 0) + 1
                         continue
-                    writer.writerow(((orientation.t_ns - start) / 1e9, *orientation.q))
-                    counts[(suit, segment)] += 1
-                if undecodable:
-                    log.warning("%s: %d orientation message(s) that do not decode were left out", path, undecodable)
-                if counts:
-                    outputs.commit()
+                    time_s = (decoded.t_ns - start) / 1e9
+                    if stream == "orientation":
+                        tables.row(f"{suit}/{parts[3]}.csv", ORIENTATION_SIDECAR, (time_s, *decoded.q))
+                        has_orientations = True
+                    elif stream == "imu":
+                        mag = decoded.mag if decoded.mag is not None and not decoded.flags & messages.FLAG_MAG_INVALID else ("", "", "")
+                        tables.row(f"{suit}/imu/{parts[3]}.csv", IMU_SIDECAR, (time_s, *decoded.gyr, *decoded.acc, *mag))
+                    else:
+                        if not len(decoded.segments) == len(decoded.q) == len(decoded.positions):
+                            undecodable["pose"] = undecodable.get("pose", 0) + 1  # arrays that do not match the segment names
+                            continue
+                        tables.row(f"{suit}/joints.csv", joints, (time_s, *(decoded.angles.get(name, "") for name in ANGLE_NAMES)))
+                        by_segment = dict(zip(decoded.segments, decoded.positions))
+                        tables.row(f"{suit}/positions.csv", positions,
+                                   (time_s, *(value for segment in SEGMENTS for value in by_segment.get(segment, ("", "", "")))))  # fmt: skip
+                for stream, count in undecodable.items():
+                    log.warning("%s: %d %s message(s) that do not decode were left out", path, count, stream)
+                if not has_orientations:
+                    raise UserError(f"{path} has no orientation stream to export (margsuit reestimate makes one from the raw imu streams)")
+                check_readable(recording, partial_ok)
+                outputs.commit()
             except BaseException:
                 bar.close(complete=False)
                 raise
@@ -187,19 +307,17 @@ def export_csv(path: str, out_dir: str, show_progress: bool | None = None) -> di
         raise UserError(f"cannot write the CSV files under {out_dir}: {error.strerror or error} (none was written)") from None
     finally:
         outputs.discard()
-    if not counts:
-        raise UserError(f"{path} has no orientation stream to export (replay it with --reestimate and record that)")
-    return counts
+    return tables.counts
 
 
-def _open_csv(target: Path, outputs: Outputs) -> Any:
+def _open_csv(target: Path, outputs: Outputs, header: Any = CSV_HEADER) -> Any:
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         file = outputs.open_text(target)
     except OSError as error:
         raise UserError(f"cannot write {target}: {error.strerror or error}") from None
     writer = csv.writer(file)
-    writer.writerow(CSV_HEADER)
+    writer.writerow(header)
     return writer
 
 
@@ -255,23 +373,27 @@ def bvh_paths(out: str, suits: list[str]) -> dict[str, Path]:
     return {suit: target / f"{suit}.bvh" for suit in suits}
 
 
-def export_bvh(path: str, out: str, show_progress: bool | None = None) -> dict[str, Path]:
-    """Write one BVH per suit from the pose stream; returns the file of each suit."""
+def export_bvh(path: str, out: str, show_progress: bool | None = None, partial_ok: bool = False) -> dict[str, Path]:
+    """Write one BVH per suit from the pose stream; returns the file of each suit. A recording cut
+    short or damaged: IncompleteRecording unless ``partial_ok`` (then a warning)."""
     from margsuit.server.recording.reestimate import body_of
     from margsuit.skeleton.bvh import write_bvh
 
     with open_recording(path) as recording:
+        if not recording.contents.complete:
+            check_readable(recording, partial_ok)
         bar = Progress(recording.size, 2, "export bvh", show_progress)
         try:
             start = session_start_ns(recording, bar.pass_callback())
             poses = read_poses(recording, bar.pass_callback())
+            check_readable(recording, partial_ok)
         except BaseException:
             bar.close(complete=False)
             raise
         bar.close()
         body = body_of(metadata_values(recording.contents.metadata.get("body", {})) or None)
     if not poses:
-        raise UserError(f"{path} has no pose stream to export (replay it with --reestimate and record that)")
+        raise UserError(f"{path} has no pose stream to export (margsuit reestimate makes one from the raw imu streams)")
     targets = bvh_paths(out, sorted(poses))
     outputs = Outputs()  # every suit's file or none
     try:
