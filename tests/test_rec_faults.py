@@ -532,3 +532,66 @@ def sessions_pair():
     endpoint = bus.free_tcp_endpoint()
     with bus.open_session(listen=[endpoint]) as server, bus.open_session(connect=[endpoint], listen=[]) as client:
         yield server, client
+
+
+def damage_header(path: str, offset: int, out: str, how: str) -> None:
+    """A copy of ``path`` whose record header at ``offset`` is damaged: its opcode, or its length (past the end, or shorter)."""
+    data = bytearray(open(path, "rb").read())
+    length = int.from_bytes(data[offset + 1 : offset + 9], "little")
+    if how == "opcode":
+        data[offset] = 0x41
+    elif how == "huge length":
+        data[offset + 1 : offset + 9] = (length | 1 << 40).to_bytes(8, "little")
+    else:  # a shorter length: the chunk is cut, and what follows it is read as a header
+        data[offset + 1 : offset + 9] = (length - 1000).to_bytes(8, "little")
+    open(out, "wb").write(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["opcode", "huge length", "short length"])
+def test_a_damaged_record_header_is_skipped_like_a_damaged_chunk(chunked, tmp_path, run_cli, endpoint, how):
+    path, chunks, per_chunk = chunked
+    bad = 1
+    damaged = str(tmp_path / "damaged.mcap")
+    damage_header(path, chunks[bad].offset, damaged, how)
+    orientations = [sum(1 for topic in topics if "/orientation/" in topic) for topics in per_chunk]
+    expected_rows = sum(orientations) - orientations[bad]
+    assert sum(orientations[bad + 1 :]) > 0
+
+    # Export: refused without --partial-ok; with it, every row but the damaged chunk's and a warning naming place and time.
+    refused = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "no"), "--no-progress")
+    assert refused.returncode == 2 and f"margsuit repair {damaged}" in refused.stderr, refused.stderr
+    result = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "csv"), "--no-progress", "--partial-ok")
+    assert result.returncode == 0, result.stderr
+    assert f"byte {chunks[bad].offset}" in result.stderr and "s into the recording" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+    assert csv_rows(tmp_path / "csv" / "suit0") == expected_rows
+
+    # Replay: the messages after the damage go out too.
+    replayed = lambda topics: sum(1 for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)  # noqa: E731
+    with bus.open_session(listen=[endpoint]) as session:
+        with Replayer(session, damaged, speed=0.0) as replayer:
+            import threading
+
+            replayer.run(threading.Event())
+            assert replayer.published == sum(replayed(topics) for topics in per_chunk) - replayed(per_chunk[bad])
+            assert chunks[bad].offset in replayer.recording.damaged
+
+    # Re-estimation: the imu samples of every other chunk.
+    out = tmp_path / "re.mcap"
+    result = run_cli("reestimate", damaged, "-o", out, "--no-progress")
+    assert result.returncode == 0, result.stderr
+    assert f"byte {chunks[bad].offset}" in result.stderr and "damaged part(s) of the input skipped" in result.stdout
+    imu = [sum(1 for topic in topics if "/imu/" in topic) for topics in per_chunk]
+    with open(out, "rb") as stream:
+        written = sum(1 for _, channel, _ in make_reader(stream).iter_messages() if "/orientation/" in channel.topic)
+    assert written == sum(imu) - imu[bad]
+
+    # Repair: every other message kept, and the repaired file reads cleanly.
+    result = run_cli("repair", damaged)
+    assert result.returncode == 0, result.stderr
+    with open(damaged, "rb") as stream:
+        reader = make_reader(stream)
+        assert reader.get_summary().statistics.message_count == sum(1 for _ in reader.iter_messages())
+        assert reader.get_summary().statistics.message_count == sum(len(topics) for topics in per_chunk) - len(per_chunk[bad])
+    clean = run_cli("export", damaged, "--format", "csv", "-o", str(tmp_path / "clean"), "--no-progress")
+    assert clean.returncode == 0 and "WARNING" not in clean.stderr, clean.stderr

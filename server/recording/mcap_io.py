@@ -164,7 +164,8 @@ class McapFile:
             raise UserError(f"{self.path} is not an MCAP file (no MCAP magic at its start)")
         self.size = os.fstat(self._file.fileno()).st_size
         self.contents = Contents()
-        self.damaged: dict[int, DamagedChunk] = {}  # offset -> a chunk skipped because it is damaged
+        self.damaged: dict[int, DamagedChunk] = {}  # offset -> a chunk (or stretch of records) skipped because it is damaged
+        self._scan_first: int | None = None  # the first log time seen so far by a scan (for the warnings' times)
 
     def close(self) -> None:
         self._file.close()
@@ -178,24 +179,87 @@ class McapFile:
     # -- scanning ------------------------------------------------------------------------
 
     def _top_level(self, offset: int, progress: Callable[[int], None] | None) -> Iterator[tuple[int, int, bytes]]:
-        """(offset, opcode, body) of every whole record from ``offset`` on; stops at a cut record or the footer."""
+        """(offset, opcode, body) of every whole record from ``offset`` on; stops at the footer or
+        where the file was cut. A record header that does not hold (an unknown opcode, a length past
+        the end or a body that does not parse) is damage when a chunk opens further on: the bytes up
+        to it are skipped with a warning (``damaged``), and the reading goes on there."""
         file, size = self._file, self.size
+        last_end_time = 0  # log time the last chunk read ends at: where a skipped stretch starts
         file.seek(offset)
         while True:
             head = file.read(_RECORD_HEAD.size)
             if len(head) < _RECORD_HEAD.size:
                 return
             opcode, length = _RECORD_HEAD.unpack(head)
-            if length > size - offset - _RECORD_HEAD.size:
-                return  # cut short inside this record
-            body = file.read(length)
+            body = None
+            if opcode in _OPCODES and length <= size - offset - _RECORD_HEAD.size:
+                body = file.read(length)
+                if not _plausible(opcode, body):
+                    body = None
+            if body is None:
+                found = self._resync(offset + 1)
+                if found is None:
+                    return  # cut short (or garbage to the end): the rest is unreadable
+                self._skip_stretch(offset, found, last_end_time)
+                offset = found
+                file.seek(offset)
+                continue
             record_offset = offset
             offset += _RECORD_HEAD.size + length
             if progress is not None:
                 progress(offset)
+            if opcode == Opcode.CHUNK and len(body) >= 16:
+                last_end_time = max(last_end_time, _LENGTH.unpack_from(body, 8)[0])
             yield record_offset, opcode, body
             if opcode == Opcode.FOOTER:
                 return
+            file.seek(offset)
+
+    def _resync(self, offset: int) -> int | None:
+        """The offset of the next record from ``offset`` on that is a chunk which opens (its CRC
+        checked) or the data end; None when there is none."""
+        file, size = self._file, self.size
+        window = 1 << 22
+        position = offset
+        while position < size:
+            file.seek(position)
+            data = file.read(window + _RECORD_HEAD.size)
+            view = np.frombuffer(data, dtype=np.uint8)
+            heads = np.flatnonzero((view[: max(len(view) - _RECORD_HEAD.size + 1, 0)] == int(Opcode.CHUNK))
+                                   | (view[: max(len(view) - _RECORD_HEAD.size + 1, 0)] == int(Opcode.DATA_END)))  # fmt: skip
+            for at in heads.tolist():
+                opcode, length = _RECORD_HEAD.unpack_from(data, at)
+                start = position + at
+                if length > size - start - _RECORD_HEAD.size:
+                    continue
+                if opcode == Opcode.DATA_END:
+                    if length == 4:
+                        return start
+                    continue
+                file.seek(start + _RECORD_HEAD.size)
+                if _open_chunk(file.read(length)) is not None:
+                    return start
+            position += window
+        return None
+
+    def _skip_stretch(self, offset: int, end: int, after_time: int) -> None:
+        """Note (and warn of, once) the bytes offset:end skipped for a record header that does not hold."""
+        if offset in self.damaged:
+            return
+        file = self._file
+        file.seek(end)
+        head = file.read(_RECORD_HEAD.size + 16)
+        before = after_time
+        until = _LENGTH.unpack_from(head, _RECORD_HEAD.size)[0] if len(head) == _RECORD_HEAD.size + 16 and head[0] == Opcode.CHUNK else 0
+        self.damaged[offset] = DamagedChunk(offset, end - offset, before, until, "a record header that does not hold")
+        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
+        span = ""
+        if first is not None and first <= before <= until:
+            span = f" ({(before - first) * 1e-9:.2f} s to {(until - first) * 1e-9:.2f} s into the recording)"
+        log.warning(
+            "%s: the record header at byte %d is damaged: the %d bytes up to the next chunk, and their messages%s, are skipped",
+            self.path, offset, end - offset, span,
+        )
 
     def _parse_or_fail(self, opcode: int, body: bytes, record_offset: int) -> Any:
         try:
@@ -216,7 +280,7 @@ class McapFile:
         except Exception as error:  # noqa: BLE001 - any parse, decompression or CRC failure
             reason = str(error) or type(error).__name__
         damage = self.damaged[record_offset] = DamagedChunk(record_offset, _RECORD_HEAD.size + len(body), start, end, reason)
-        first = self.contents.start_time
+        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
         span = ""
         if first is not None and first <= start <= end:
             span = f" ({(start - first) * 1e-9:.2f} s to {(end - first) * 1e-9:.2f} s into the recording)"
@@ -305,6 +369,7 @@ class McapFile:
                 if count:
                     first = chunk_first if first is None else min(first, chunk_first)
                     last = chunk_last if last is None else max(last, chunk_last)
+                    self._scan_first = first
             elif opcode == Opcode.MESSAGE:
                 record = self._parse_or_fail(opcode, body, record_offset)
                 contents.message_count += 1
@@ -400,6 +465,7 @@ def _indexed_messages(index: Any) -> int:
 
 
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
+_OPCODES = frozenset(int(opcode) for opcode in Opcode)
 _MESSAGE_RECORD = struct.Struct("<QHIQQ")  # a message record after its opcode: length, channel, sequence, times
 _LENGTH = struct.Struct("<Q")
 _MESSAGE_OPCODE = int(Opcode.MESSAGE)
@@ -502,6 +568,21 @@ def _block_at(data: bytes, offsets: np.ndarray, channels: np.ndarray | None = No
         offsets + _HEAD_DTYPE.itemsize,
         end,
     )
+
+
+def _plausible(opcode: int, body: bytes) -> bool:
+    """Whether a top-level record's body is what its opcode says (chunks are checked when opened,
+    message indexes by their own length; the few others by parsing)."""
+    if opcode == Opcode.CHUNK:
+        return True
+    if opcode == Opcode.MESSAGE_INDEX:
+        return len(body) >= _INDEX_HEAD.size and _INDEX_HEAD.size + _INDEX_HEAD.unpack_from(body)[1] == len(body)
+    if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
+        try:
+            _parse(opcode, body)
+        except Exception:  # noqa: BLE001 - any parse failure: the header does not hold
+            return False
+    return True
 
 
 def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
