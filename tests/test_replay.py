@@ -585,3 +585,111 @@ def test_a_recorded_calibration_from_a_pose_puts_the_avatar_back_at_the_origin()
     first = after.positions[next(row for row in range(after.pose_count) if after.suits[after.pose_suit[row]] == "suit1"), 0, :2]
     assert np.linalg.norm(moved) > 1e-6  # the simulated wearer's sway had moved it
     assert np.array_equal(first, np.zeros(2))
+
+
+def paused_seek_frames(server, client, path: str, seeks: list[float], reestimate: bool = False) -> list[tuple[list, list]]:
+    """Pause a replay, seek to each position; (poses, orientations) that arrive after each seek (nothing else plays)."""
+    poses = Collector(client, "margsuit/suit0/pose")
+    orientations = Collector(client, "margsuit/suit0/orientation/*")
+    imu = Collector(client, "margsuit/suit0/imu/*")
+    states = Collector(client, bus.control_key("replay"))
+    commands = bus.publisher(client, bus.control_key("command"))
+    stop = threading.Event()
+    out = []
+    with Replayer(server, path, speed=1.0, reestimate=reestimate) as replayer:
+        thread = threading.Thread(target=replayer.run, args=(stop,))
+        thread.start()
+        try:
+            wait_matched(commands)
+            send_command(commands, "pause")
+            wait_until(lambda: states.items and not messages.decode(messages.ReplayState, states.items[-1][1]).playing)
+            wait_for_subscriber(server, bus.pose_key("suit0"))
+            for seek in seeks:
+                time.sleep(0.2)  # anything still on its way before the pause has arrived
+                poses.clear(), orientations.clear(), imu.clear()
+                send_command(commands, "seek", position_s=seek)
+                wait_until(lambda: len(poses.items) >= 1 and len(orientations.items) >= 15)  # noqa: B023
+                time.sleep(0.2)  # and nothing more comes: the replay stays paused
+                out.append(([messages.decode(messages.Pose, data) for _, data, _ in poses.items],
+                            [(key, messages.decode(messages.Orientation, data)) for key, data, _ in orientations.items]))  # fmt: skip
+                assert not imu.items  # the frame only: the raw streams do not play
+            assert not messages.decode(messages.ReplayState, states.items[-1][1]).playing
+        finally:
+            stop.set()
+            thread.join()
+            commands.undeclare()
+    for collector in (poses, orientations, imu, states):
+        collector.subscriber.undeclare()
+    return out
+
+
+def test_a_seek_while_paused_shows_the_frame_at_that_time(paced_recording, sessions):
+    path, _ = paced_recording
+    server, client = sessions
+    seeks = [1.0, 0.3]
+    with open_recording(path) as recording:
+        start = recording.contents.start_time
+        recorded = list(recording.messages())
+    frames = paused_seek_frames(server, client, path, seeks)
+    for seek, (poses, orientations) in zip(seeks, frames):
+        at = start + int(seek * 1e9)
+        expected_pose = next(m for m in recorded if m.topic.endswith("/pose") and m.log_time >= at)
+        assert len(poses) == 1
+        assert msgspec.structs.replace(poses[0], source_ns=0) == msgspec.structs.replace(messages.decode(messages.Pose, expected_pose.data), source_ns=0)
+        for segment in SEGMENTS:
+            key = bus.orientation_key("suit0", segment)
+            first = next(m for m in recorded if m.topic == key and m.log_time >= at)
+            assert [o for k, o in orientations if k == key] == [messages.decode(messages.Orientation, first.data)]
+    assert frames[0][0][0].t_ns > frames[1][0][0].t_ns  # the avatar moved back with the slider
+
+
+def test_a_seek_while_paused_shows_the_reestimated_frame_with_reestimate(paced_recording, sessions):
+    path, _ = paced_recording
+    server, client = sessions
+    frames = paused_seek_frames(server, client, path, [0.8], reestimate=True)
+    poses, orientations = frames[0]
+    # The first frame of a re-estimation started there (as playing from there shows it).
+    with open_recording(path) as recording:
+        at = recording.contents.start_time + 800_000_000
+        reestimation = Reestimation.of(recording)
+        first = None
+        for block in recording.blocks():
+            got = reestimation.run(block.take(block.log_time >= at))
+            if got.pose_count:
+                first = got
+                break
+    expected_pose = first.pose(0)[1]
+    assert len(poses) == 1 and msgspec.structs.replace(poses[0], source_ns=0) == expected_pose
+    assert {o.worker for _, o in orientations} == {"reestimate"}
+    assert sorted((key, o) for key, o in orientations) == sorted(
+        (bus.orientation_key(suit, segment), o) for suit, segment, o in (first.orientation(row) for row in range(first.orientation_count))
+        if o.t_ns <= expected_pose.t_ns
+    )
+
+
+def test_replay_with_the_viewer_says_its_address(paced_recording, http_port):
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    path, _ = paced_recording
+    process = subprocess.Popen([sys.executable, "-m", "margsuit", "replay", path, "--port", str(http_port)], stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        while not any("viewer on" in line for line in lines):
+            line = process.stderr.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        url = next(line for line in lines if "viewer on" in line).split("viewer on ")[1].strip()
+        assert url == f"http://127.0.0.1:{http_port}"
+        with urllib.request.urlopen(url, timeout=10) as page:  # the address is the viewer's
+            assert page.status == 200
+        process.send_signal(signal.SIGINT)
+        rest = process.stderr.read()
+        process.wait(30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0 and "Traceback" not in rest, rest

@@ -1,12 +1,17 @@
-"""``margsuit export FILE.mcap --format csv|bvh -o PATH``.
+"""``margsuit export FILE.mcap --format csv|bvh -o PATH [--raw] [--partial-ok]``.
 
-CSV (DESIGN.md): ``PATH/<suit>/<segment>.csv`` with ``time_s,qw,qx,qy,qz``, q_E_S from the
-orientation stream, time_s the sensor time since the session's first sample (the earliest
-imu, orientation or truth sample of the recording; a first pass over the message headers
-finds it). BVH: one file per suit from the pose stream (skeleton/bvh.py), ``PATH/<suit>.bvh``,
-or PATH itself when it ends in ``.bvh`` and the recording holds one suit. Files are written under
-temporary names and renamed into place at the end: an export that fails or is interrupted
-(Ctrl-C: exit 130) leaves no partial file.
+CSV (DESIGN.md), per suit: ``PATH/<suit>/<segment>.csv`` with ``time_s,qw,qx,qy,qz``, q_E_S from
+the orientation stream; ``joints.csv`` (time_s and the joint angles, deg, in
+skeleton.posture.ANGLE_NAMES) and ``positions.csv`` (time_s and each segment's proximal joint
+position, m) from the pose stream; with ``--raw`` ``imu/<segment>.csv`` (the raw samples, in the
+columns ``margsuit estimate`` reads). Beside each table a ``<table>.json`` names its frame, source
+and the unit of every column (CSV readers trip on comment lines). time_s is the sensor time since
+the session's first sample (the earliest imu, orientation or truth sample of the recording; a first
+pass over the message headers finds it). BVH: one file per suit from the pose stream
+(skeleton/bvh.py), ``PATH/<suit>.bvh``, or PATH itself when it ends in ``.bvh`` and the recording
+holds one suit. Files are written under temporary names and renamed into place at the end: an
+export that fails or is interrupted (Ctrl-C: exit 130) leaves no partial file. A recording cut short
+or damaged is refused with how to repair it, unless ``--partial-ok``.
 """
 
 from __future__ import annotations
