@@ -596,7 +596,7 @@ def paused_seek_frames(server, client, path: str, seeks: list[float], reestimate
     commands = bus.publisher(client, bus.control_key("command"))
     stop = threading.Event()
     out = []
-    with Replayer(server, path, speed=1.0, reestimate=reestimate) as replayer:
+    with Replayer(server, path, speed=1.0, reestimate=reestimate, hold_at_end=True) as replayer:  # held at the end: a late pause still seeks
         thread = threading.Thread(target=replayer.run, args=(stop,))
         thread.start()
         try:
