@@ -100,6 +100,12 @@ class MessageBlock:
             self._publish_time = np.frombuffer(self.data, dtype=np.uint8)[at[:, None] + np.arange(8)].copy().view("<u8").reshape(-1).astype(np.int64)
         return self._publish_time
 
+    @property
+    def sequence(self) -> np.ndarray:
+        """(n,) int64 message sequence numbers (read from the heads)."""
+        at = self.start - _SEQUENCE_FROM_END
+        return np.frombuffer(self.data, dtype=np.uint8)[at[:, None] + np.arange(4)].copy().view("<u4").reshape(-1).astype(np.int64)
+
     def __len__(self) -> int:
         return len(self.channel)
 
@@ -158,7 +164,8 @@ class McapFile:
             raise UserError(f"{self.path} is not an MCAP file (no MCAP magic at its start)")
         self.size = os.fstat(self._file.fileno()).st_size
         self.contents = Contents()
-        self.damaged: dict[int, DamagedChunk] = {}  # offset -> a chunk skipped because it is damaged
+        self.damaged: dict[int, DamagedChunk] = {}  # offset -> a chunk (or stretch of records) skipped because it is damaged
+        self._scan_first: int | None = None  # the first log time seen so far by a scan (for the warnings' times)
 
     def close(self) -> None:
         self._file.close()
@@ -172,24 +179,87 @@ class McapFile:
     # -- scanning ------------------------------------------------------------------------
 
     def _top_level(self, offset: int, progress: Callable[[int], None] | None) -> Iterator[tuple[int, int, bytes]]:
-        """(offset, opcode, body) of every whole record from ``offset`` on; stops at a cut record or the footer."""
+        """(offset, opcode, body) of every whole record from ``offset`` on; stops at the footer or
+        where the file was cut. A record header that does not hold (an unknown opcode, a length past
+        the end or a body that does not parse) is damage when a chunk opens further on: the bytes up
+        to it are skipped with a warning (``damaged``), and the reading goes on there."""
         file, size = self._file, self.size
+        last_end_time = 0  # log time the last chunk read ends at: where a skipped stretch starts
         file.seek(offset)
         while True:
             head = file.read(_RECORD_HEAD.size)
             if len(head) < _RECORD_HEAD.size:
                 return
             opcode, length = _RECORD_HEAD.unpack(head)
-            if length > size - offset - _RECORD_HEAD.size:
-                return  # cut short inside this record
-            body = file.read(length)
+            body = None
+            if opcode in _OPCODES and length <= size - offset - _RECORD_HEAD.size:
+                body = file.read(length)
+                if not _plausible(opcode, body):
+                    body = None
+            if body is None:
+                found = self._resync(offset + 1)
+                if found is None:
+                    return  # cut short (or garbage to the end): the rest is unreadable
+                self._skip_stretch(offset, found, last_end_time)
+                offset = found
+                file.seek(offset)
+                continue
             record_offset = offset
             offset += _RECORD_HEAD.size + length
             if progress is not None:
                 progress(offset)
+            if opcode == Opcode.CHUNK and len(body) >= 16:
+                last_end_time = max(last_end_time, _LENGTH.unpack_from(body, 8)[0])
             yield record_offset, opcode, body
             if opcode == Opcode.FOOTER:
                 return
+            file.seek(offset)
+
+    def _resync(self, offset: int) -> int | None:
+        """The offset of the next record from ``offset`` on that is a chunk which opens (its CRC
+        checked) or the data end; None when there is none."""
+        file, size = self._file, self.size
+        window = 1 << 22
+        position = offset
+        while position < size:
+            file.seek(position)
+            data = file.read(window + _RECORD_HEAD.size)
+            view = np.frombuffer(data, dtype=np.uint8)
+            heads = np.flatnonzero((view[: max(len(view) - _RECORD_HEAD.size + 1, 0)] == int(Opcode.CHUNK))
+                                   | (view[: max(len(view) - _RECORD_HEAD.size + 1, 0)] == int(Opcode.DATA_END)))  # fmt: skip
+            for at in heads.tolist():
+                opcode, length = _RECORD_HEAD.unpack_from(data, at)
+                start = position + at
+                if length > size - start - _RECORD_HEAD.size:
+                    continue
+                if opcode == Opcode.DATA_END:
+                    if length == 4:
+                        return start
+                    continue
+                file.seek(start + _RECORD_HEAD.size)
+                if _open_chunk(file.read(length)) is not None:
+                    return start
+            position += window
+        return None
+
+    def _skip_stretch(self, offset: int, end: int, after_time: int) -> None:
+        """Note (and warn of, once) the bytes offset:end skipped for a record header that does not hold."""
+        if offset in self.damaged:
+            return
+        file = self._file
+        file.seek(end)
+        head = file.read(_RECORD_HEAD.size + 16)
+        before = after_time
+        until = _LENGTH.unpack_from(head, _RECORD_HEAD.size)[0] if len(head) == _RECORD_HEAD.size + 16 and head[0] == Opcode.CHUNK else 0
+        self.damaged[offset] = DamagedChunk(offset, end - offset, before, until, "a record header that does not hold")
+        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
+        span = ""
+        if first is not None and first <= before <= until:
+            span = f" ({(before - first) * 1e-9:.2f} s to {(until - first) * 1e-9:.2f} s into the recording)"
+        log.warning(
+            "%s: the record header at byte %d is damaged: the %d bytes up to the next chunk, and their messages%s, are skipped",
+            self.path, offset, end - offset, span,
+        )
 
     def _parse_or_fail(self, opcode: int, body: bytes, record_offset: int) -> Any:
         try:
@@ -210,7 +280,7 @@ class McapFile:
         except Exception as error:  # noqa: BLE001 - any parse, decompression or CRC failure
             reason = str(error) or type(error).__name__
         damage = self.damaged[record_offset] = DamagedChunk(record_offset, _RECORD_HEAD.size + len(body), start, end, reason)
-        first = self.contents.start_time
+        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
         span = ""
         if first is not None and first <= start <= end:
             span = f" ({(start - first) * 1e-9:.2f} s to {(end - first) * 1e-9:.2f} s into the recording)"
@@ -218,27 +288,6 @@ class McapFile:
             "%s: the chunk at byte %d (%d bytes) is damaged (%s): its messages%s are skipped",
             self.path, record_offset, damage.length, reason, span,
         )
-
-    def _records(self, offset: int, progress: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
-        """(offset, record) from ``offset`` on, chunks broken up (damaged ones skipped); stops at a cut record."""
-        for record_offset, opcode, body in self._top_level(offset, progress):
-            if opcode == Opcode.CHUNK:
-                data = _open_chunk(body)
-                if data is None:
-                    self._skip_damaged(record_offset, body)
-                    continue
-                yield record_offset, data[0]
-                yield from ((record_offset, record) for record in _chunk_records(data[1]))
-                continue
-            if opcode not in _WANTED_RECORDS:
-                continue
-            yield record_offset, self._parse_or_fail(opcode, body, record_offset)
-
-    def records(self, progress: Callable[[int], None] | None = None) -> Iterator[Any]:
-        """Every readable record from the start (Schema, Channel, Message, Metadata), chunks opened."""
-        for _offset, record in self._records(len(MAGIC), progress):
-            if not isinstance(record, (Chunk, _Footer)):
-                yield record
 
     def _remember(self, record: Any, contents: Contents) -> None:
         if isinstance(record, Schema):
@@ -320,6 +369,7 @@ class McapFile:
                 if count:
                     first = chunk_first if first is None else min(first, chunk_first)
                     last = chunk_last if last is None else max(last, chunk_last)
+                    self._scan_first = first
             elif opcode == Opcode.MESSAGE:
                 record = self._parse_or_fail(opcode, body, record_offset)
                 contents.message_count += 1
@@ -339,36 +389,6 @@ class McapFile:
         contents.valid_bytes = valid
         self.contents = contents
         return contents
-
-    def batches(
-        self,
-        offset: int | None = None,
-        progress: Callable[[int], None] | None = None,
-        channels: Container[int] | None = None,
-    ) -> Iterator[list[tuple[int, int, int, bytes]]]:
-        """The messages from ``offset`` (a ChunkMark offset; default the start) as lists of
-        (channel id, log_time, publish_time, data), one list per chunk, in file order; only
-        those of ``channels`` (ids) when given.
-
-        Channels and schemas met on the way are added to ``contents`` (a scan has seen them all).
-        """
-        remember = lambda record: self._remember(record, self.contents)  # noqa: E731
-        for record_offset, opcode, body in self._top_level(len(MAGIC) if offset is None else offset, progress):
-            if opcode == Opcode.CHUNK:
-                opened = _open_chunk(body)
-                if opened is None:
-                    self._skip_damaged(record_offset, body)
-                    continue
-                batch: list[tuple[int, int, int, bytes]] = []
-                _chunk_messages(opened[1], batch.append, remember, channels)
-                if batch:
-                    yield batch
-            elif opcode == Opcode.MESSAGE:
-                record = self._parse_or_fail(opcode, body, record_offset)
-                if channels is None or record.channel_id in channels:
-                    yield [(record.channel_id, record.log_time, record.publish_time, record.data)]
-            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-                remember(self._parse_or_fail(opcode, body, record_offset))
 
     def blocks(
         self,
@@ -419,23 +439,21 @@ class McapFile:
         topics: Callable[[str], bool] | None = None,
         progress: Callable[[int], None] | None = None,
     ) -> Iterator[RecordedMessage]:
-        """Messages in file order from ``offset`` (a ChunkMark offset; default the start)."""
+        """Messages in file order from ``offset`` (a ChunkMark offset; default the start), one object
+        each (``blocks`` is the fast way): those whose topic ``topics`` accepts."""
         channels = self.contents.channels
         schemas = self.contents.schemas
-        heads: dict[int, tuple[str, str, str] | None] = {}  # channel id -> (topic, encoding, schema name), None: not wanted
-        for batch in self.batches(offset, progress):
-            for channel_id, log_time, publish_time, data in batch:
-                head = heads.get(channel_id, _UNKNOWN)
-                if head is _UNKNOWN:
-                    channel = channels.get(channel_id)
-                    if channel is None:
-                        continue  # not (yet) defined: skipped, as a reader must
-                    schema = schemas.get(channel.schema_id)
-                    wanted = topics is None or topics(channel.topic)
-                    head = (channel.topic, channel.message_encoding, schema.name if schema is not None else "") if wanted else None
-                    heads[channel_id] = head
-                if head is not None:
-                    yield RecordedMessage(head[0], head[1], head[2], log_time, publish_time, data)
+        wanted = None
+        if topics is not None:
+            wanted = {channel_id for channel_id, channel in channels.items() if topics(channel.topic)}
+        for block in self.blocks(offset, progress, wanted):
+            payloads = block.payloads()
+            for channel_id, log_time, publish_time, data in zip(block.channel.tolist(), block.log_time.tolist(), block.publish_time.tolist(), payloads):
+                channel = channels.get(channel_id)
+                if channel is None:
+                    continue  # not defined: skipped, as a reader must
+                schema = schemas.get(channel.schema_id)
+                yield RecordedMessage(channel.topic, channel.message_encoding, schema.name if schema is not None else "", log_time, publish_time, data)
 
 
 def _indexed_messages(index: Any) -> int:
@@ -446,9 +464,8 @@ def _indexed_messages(index: Any) -> int:
     return entries // 16 if entries % 16 == 0 else -1
 
 
-_UNKNOWN = object()
-_WANTED_RECORDS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA, Opcode.FOOTER})
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
+_OPCODES = frozenset(int(opcode) for opcode in Opcode)
 _MESSAGE_RECORD = struct.Struct("<QHIQQ")  # a message record after its opcode: length, channel, sequence, times
 _LENGTH = struct.Struct("<Q")
 _MESSAGE_OPCODE = int(Opcode.MESSAGE)
@@ -460,6 +477,7 @@ _HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"),
 _LOG_HEAD_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8")])
 _PUBLISH_AT = _LOG_HEAD_DTYPE.itemsize  # where a message record's publish time starts
 _PUBLISH_FROM_END = _HEAD_DTYPE.itemsize - _PUBLISH_AT  # ... counted back from where its data starts
+_SEQUENCE_FROM_END = _HEAD_DTYPE.itemsize - _HEAD_DTYPE.fields["sequence"][1]
 _INDEX_HEAD = struct.Struct("<HI")  # a MessageIndex record: channel id, byte length of its (log_time, offset) entries
 
 
@@ -552,6 +570,21 @@ def _block_at(data: bytes, offsets: np.ndarray, channels: np.ndarray | None = No
     )
 
 
+def _plausible(opcode: int, body: bytes) -> bool:
+    """Whether a top-level record's body is what its opcode says (chunks are checked when opened,
+    message indexes by their own length; the few others by parsing)."""
+    if opcode == Opcode.CHUNK:
+        return True
+    if opcode == Opcode.MESSAGE_INDEX:
+        return len(body) >= _INDEX_HEAD.size and _INDEX_HEAD.size + _INDEX_HEAD.unpack_from(body)[1] == len(body)
+    if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
+        try:
+            _parse(opcode, body)
+        except Exception:  # noqa: BLE001 - any parse failure: the header does not hold
+            return False
+    return True
+
+
 def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
     """The chunk record and its decompressed records; None when it is damaged."""
     try:
@@ -559,33 +592,6 @@ def _open_chunk(body: bytes) -> tuple[Chunk, bytes] | None:
         return chunk, _decompress(chunk)
     except Exception:  # noqa: BLE001 - any parse, decompression or CRC failure ends the data
         return None
-
-
-def _chunk_messages(
-    data: bytes,
-    add: Callable[[tuple[int, int, int, bytes]], None],
-    remember: Callable[[Any], None],
-    channels: Container[int] | None = None,
-) -> None:
-    """``add((channel id, log_time, publish_time, data))`` for every message of a decompressed chunk
-    (of ``channels`` only, when given); ``remember(record)`` for its schemas and channels. One
-    struct unpack per message, no record objects."""
-    unpack_message, unpack_length = _MESSAGE_RECORD.unpack_from, _LENGTH.unpack_from
-    head, message_head = _RECORD_HEAD.size, _RECORD_HEAD.size + _MESSAGE_HEAD.size
-    position, end = 0, len(data)
-    while position + head <= end:
-        opcode = data[position]
-        if opcode == _MESSAGE_OPCODE:
-            length, channel_id, _sequence, log_time, publish_time = unpack_message(data, position + 1)
-            body_end = position + head + length
-            if channels is None or channel_id in channels:
-                add((channel_id, log_time, publish_time, data[position + message_head : body_end]))
-        else:
-            (length,) = unpack_length(data, position + 1)
-            body_end = position + head + length
-            if opcode in _SCHEMA_OR_CHANNEL:
-                remember(_parse(opcode, data[position + head : body_end]))
-        position = body_end
 
 
 def _scan_chunk(data: bytes, remember: Callable[[Any], None]) -> tuple[int, int, int]:
@@ -626,28 +632,6 @@ def _decompress(chunk: Chunk) -> bytes:
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise ValueError("chunk CRC mismatch")
     return data
-
-
-def _chunk_records(data: bytes) -> Iterator[Any]:
-    """The records inside a decompressed chunk, one at a time (messages parsed by hand: fast)."""
-    view = memoryview(data)
-    position, end = 0, len(data)
-    while position + _RECORD_HEAD.size <= end:
-        opcode, length = _RECORD_HEAD.unpack_from(view, position)
-        position += _RECORD_HEAD.size
-        body_end = position + length
-        if opcode == Opcode.MESSAGE:
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(view, position)
-            yield Message(
-                channel_id=channel_id,
-                sequence=sequence,
-                log_time=log_time,
-                publish_time=publish_time,
-                data=bytes(view[position + _MESSAGE_HEAD.size : body_end]),
-            )
-        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-            yield _parse(opcode, bytes(view[position:body_end]))
-        position = body_end
 
 
 def _parse(opcode: int, body: bytes) -> Any:
@@ -716,3 +700,154 @@ def _jsonable(value: Any) -> Any:
     if hasattr(value, "to_dict"):
         return value.to_dict()
     raise TypeError(f"metadata value of type {type(value).__name__} is not JSON")
+
+
+# -- writing ---------------------------------------------------------------------------------------
+
+
+def message_records(channel: np.ndarray, log_time: np.ndarray, publish_time: np.ndarray, payloads: list[bytes]) -> list[bytes]:
+    """Whole MCAP message records (sequence 0) of the payloads, their heads built in one pass."""
+    count = len(payloads)
+    if not count:
+        return []
+    heads = np.zeros(count, dtype=_HEAD_DTYPE)
+    heads["opcode"] = _MESSAGE_OPCODE
+    heads["length"] = np.fromiter(map(len, payloads), dtype=np.int64, count=count) + _MESSAGE_HEAD.size
+    heads["channel"], heads["log_time"], heads["publish_time"] = channel, log_time, publish_time
+    raw = heads.tobytes()
+    size = _HEAD_DTYPE.itemsize
+    return [raw[row * size : row * size + size] + payload for row, payload in enumerate(payloads)]
+
+
+def block_records(block: MessageBlock, rows: np.ndarray) -> list[bytes]:
+    """The whole message records (head and data, as they lie in the chunk) of a block's ``rows``."""
+    data = block.data
+    return [data[a:b] for a, b in zip((block.start[rows] - _HEAD_DTYPE.itemsize).tolist(), block.end[rows].tolist())]
+
+
+def _message_index(channel_id: int, log_time: np.ndarray, offset: np.ndarray) -> bytes:
+    """A MessageIndex record: channel id, then (log time, offset in the chunk) of each message, in one pass."""
+    entries = np.empty((len(log_time), 2), dtype="<u8")
+    entries[:, 0], entries[:, 1] = log_time, offset
+    body = entries.tobytes()
+    return _RECORD_HEAD.pack(Opcode.MESSAGE_INDEX, _INDEX_HEAD.size + len(body)) + _INDEX_HEAD.pack(channel_id, len(body)) + body
+
+
+class ChunkWriter:
+    """A finished MCAP file (header, chunks with their message indexes, summary with statistics,
+    chunk and metadata indexes, footer) written from whole message records, a chunk at a call:
+    for tools that copy most of a recording's records as they are and add a few of their own.
+    Schemas and channels go out as records of their own before the chunks that use them."""
+
+    def __init__(self, stream: Any, library: str, level: int = 1):
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
+
+        self._stream = stream
+        self._builder = RecordBuilder
+        self._compressor = zstandard.ZstdCompressor(level=level)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._metadata_indexes: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}
+        self.messages = 0
+        self._first: int | None = None
+        self._last: int | None = None
+        self._position = 0
+        self._write(MAGIC)
+        self._record(Header(profile="", library=library))
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._position += len(data)
+
+    def _record(self, record: Any) -> int:
+        """Write one record; returns its length."""
+        builder = self._builder()
+        record.write(builder)
+        data = builder.end()
+        self._write(data)
+        return len(data)
+
+    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
+        schema = Schema(id=schema_id, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._record(schema)
+
+    def add_channel(self, channel_id: int, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> None:
+        channel = Channel(id=channel_id, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=dict(metadata or {}))
+        self._channels.append(channel)
+        self._record(channel)
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        from mcap.records import MetadataIndex
+
+        offset = self._position
+        length = self._record(Metadata(name=name, metadata=dict(values)))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def write_chunk(self, channel: np.ndarray, log_time: np.ndarray, records: list[bytes]) -> None:
+        """One chunk of whole message records (in the order given), with a message index per channel."""
+        from mcap.records import ChunkIndex
+
+        if not records:
+            return
+        lengths = np.fromiter(map(len, records), dtype=np.int64, count=len(records))
+        offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        data = b"".join(records)
+        compressed = self._compressor.compress(data)
+        start, end = int(log_time.min()), int(log_time.max())
+        chunk_offset = self._position
+        chunk_length = self._record(
+            Chunk(compression="zstd", data=compressed, message_start_time=start, message_end_time=end,
+                  uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data))
+        )  # fmt: skip
+        index_start = self._position
+        index_offsets: dict[int, int] = {}
+        order = np.argsort(channel, kind="stable")
+        ids, firsts = np.unique(channel[order], return_index=True)
+        for channel_id, a, b in zip(ids.tolist(), firsts.tolist(), [*firsts[1:].tolist(), len(order)]):
+            rows = order[a:b]
+            index_offsets[channel_id] = self._position
+            self._write(_message_index(channel_id, log_time[rows], offsets[rows]))
+            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(rows)
+        self._chunk_indexes.append(
+            ChunkIndex(message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset, chunk_length=chunk_length,
+                       message_index_offsets=index_offsets, message_index_length=self._position - index_start,
+                       compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data))
+        )  # fmt: skip
+        self.messages += len(records)
+        self._first = start if self._first is None else min(self._first, start)
+        self._last = end if self._last is None else max(self._last, end)
+
+    def finish(self) -> None:
+        """The data end, the summary and the footer."""
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self._record(DataEnd(data_section_crc=0))
+        summary_start = self._position
+        groups = []
+
+        def group(opcode: int, records: list) -> None:
+            if records:
+                begin = self._position
+                for record in records:
+                    self._record(record)
+                groups.append(SummaryOffset(group_opcode=opcode, group_start=begin, group_length=self._position - begin))
+
+        statistics = Statistics(
+            message_count=self.messages, schema_count=len(self._schemas), channel_count=len(self._channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self._first or 0, message_end_time=self._last or 0, channel_message_counts=dict(self._counts),
+        )  # fmt: skip
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [statistics])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        summary_offset_start = self._position
+        for offset in groups:
+            self._record(offset)
+        self._record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=0))
+        self._write(MAGIC)
