@@ -103,6 +103,21 @@ def test_calibrate_sensors_then_run_with_the_calibration(tmp_path, endpoint, run
     assert np.mean(uncorrected) > 5 * np.mean(live), (uncorrected, live)
     assert np.mean(corrected) == pytest.approx(np.mean(live), abs=0.5)
 
+    # Re-estimated as a file: with the recorded calibration by default, or with the one given.
+    for extra, said in (((), "as recorded"), (("--sensor-calibration", str(path)), str(path))):
+        again = tmp_path / f"again{len(extra)}.mcap"
+        done = run_cli("reestimate", str(record), "-o", str(again), "--no-progress", *extra, timeout=120)
+        assert done.returncode == 0, done.stderr[-3000:]
+        metadata, _, _, reestimated, _ = read_recording(again)
+        assert metadata["reestimation"]["sensor_calibration"] == said
+        assert metadata["sensor_calibration"]["sensor"] == calibration.to_dict()["sensor"]
+        errors = []
+        for segment in SEGMENTS:
+            times = sorted(set(reestimated[segment]) & set(truth[segment]))
+            q_true = np.array([truth[segment][t] for t in times])
+            errors.append(heading_error_deg([reestimated[segment][t] for t in times], q_true)[len(times) // 2:].mean())
+        assert np.mean(errors) == pytest.approx(np.mean(live), abs=0.5), (errors, live)
+
 
 def test_ctrl_c_leaves_no_half_file_and_the_old_one_as_it_was(tmp_path):
     path = tmp_path / "cal.toml"

@@ -25,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--root", choices=("feet", "fixed"), default=None,
         help="the avatar's root by foot contact or standing over the origin (default: as recorded, else feet)",
     )  # fmt: skip
+    parser.add_argument(
+        "--sensor-calibration", metavar="FILE.toml", default=None,
+        help="sensor calibration (from calibrate-sensors) applied to the raw samples (default: the one recorded, if any)",
+    )  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -37,7 +41,7 @@ def _same_file(a: str, b: str) -> bool:
         return False
 
 
-def check_paths(source: str, output: str, calibration: str | None) -> None:
+def check_paths(source: str, output: str, calibration: str | None, sensor_calibration: str | None = None) -> None:
     """UserError for a missing or folder input, an output that is the input or cannot be made."""
     if not os.path.exists(source):
         raise UserError(f"recording {source} does not exist")
@@ -52,19 +56,22 @@ def check_paths(source: str, output: str, calibration: str | None) -> None:
         raise UserError(f"cannot write {output}: the folder {folder} does not exist")
     if calibration is not None and not os.path.isfile(calibration):
         raise UserError(f"calibration {calibration} does not exist")
+    if sensor_calibration is not None and not os.path.isfile(sensor_calibration):
+        raise UserError(f"sensor calibration {sensor_calibration} does not exist")
 
 
 def main(args: argparse.Namespace) -> int:
     from margsuit.server.recording.export import Progress
     from margsuit.server.recording.reestimate import reestimate_file
 
-    check_paths(args.input, args.output, args.calibration)
+    check_paths(args.input, args.output, args.calibration, args.sensor_calibration)
     partial = args.output + PARTIAL_SUFFIX
     bar = None
     done = False
     try:
         bar = Progress(os.path.getsize(args.input), 1, "reestimate", False if args.no_progress else None)
-        report = reestimate_file(args.input, partial, args.filter_name, args.calibration, args.root, bar.pass_callback())
+        report = reestimate_file(args.input, partial, args.filter_name, args.calibration, args.root, bar.pass_callback(),
+                                 sensor_calibration_path=args.sensor_calibration)
         bar.close()
         try:
             os.replace(partial, args.output)

@@ -71,8 +71,10 @@ class Settings:
             raise UserError(f"unknown filter {self.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
 
 
-def settings_of(recording: Any, filter_name: str | None = None, calibration: Any = None, root: str | None = None) -> Settings:
-    """The Settings of a scanned recording: its body, filter, root and calibration metadata, unless told otherwise."""
+def settings_of(recording: Any, filter_name: str | None = None, calibration: Any = None, root: str | None = None,
+                sensor_calibration: Any = None) -> Settings:
+    """The Settings of a scanned recording: its body, filter, root, calibration and sensor
+    calibration metadata, unless told otherwise (``sensor_calibration``: a SensorCalibration)."""
     from margsuit.server.recording.mcap_io import metadata_values
 
     metadata = {name: metadata_values(values) for name, values in recording.contents.metadata.items()}
@@ -94,7 +96,38 @@ def settings_of(recording: Any, filter_name: str | None = None, calibration: Any
         recorded_calibration=metadata.get("calibration") or None,
         expected_segments={suit: frozenset(indices) for suit, indices in expected.items()},
         root=str(root or configuration.get("root") or DEFAULT_ROOT),
+        correct_samples=sensor_corrector(sensor_calibration or recorded_sensor_calibration(metadata, recording.path)),
     )
+
+
+def recorded_sensor_calibration(metadata: dict[str, Any], where: str) -> Any:
+    """The sensor calibration the recording was made with (its metadata), or None."""
+    from margsuit.server.acquisition.sensor_calibration import SensorCalibration
+
+    values = metadata.get("sensor_calibration")
+    if not values:
+        return None
+    try:
+        return SensorCalibration.from_dict(values, f"{where}, metadata sensor_calibration: ")
+    except (UserError, TypeError, ValueError, KeyError) as error:
+        log.warning("%s: its sensor calibration metadata cannot be read, re-estimating without it: %s", where, error)
+        return None
+
+
+def sensor_corrector(calibration: Any) -> Any:
+    """``correct_samples`` of Settings for a SensorCalibration: each row corrected by the sensor
+    calibrated on its segment (imu streams hold the samples as received)."""
+    if calibration is None:
+        return None
+    from margsuit.server.acquisition.sensor_calibration import apply_sensor_calibration
+
+    names = np.asarray(SEGMENTS, dtype=object)
+
+    def correct(suit: str, segment: np.ndarray, flat: np.ndarray) -> np.ndarray:
+        gyr, acc, mag = apply_sensor_calibration(calibration, list(names[segment]), flat[:, 0:3], flat[:, 3:6], flat[:, 6:9])
+        return np.concatenate([gyr, acc, mag], axis=1)
+
+    return correct
 
 
 def body_of(values: dict[str, Any] | None) -> Any:
@@ -699,9 +732,14 @@ def reestimate_file(
         from margsuit.skeleton.calibration import Calibration
 
         calibration = Calibration.from_toml(calibration_path)
+    sensor_calibration = None
+    if sensor_calibration_path is not None:
+        from margsuit.server.acquisition.sensor_calibration import SensorCalibration
+
+        sensor_calibration = SensorCalibration.from_toml(sensor_calibration_path)
     with open_recording(source) as recording:
         contents = recording.contents
-        settings = settings_of(recording, filter_name, calibration, root)
+        settings = settings_of(recording, filter_name, calibration, root, sensor_calibration)
         if correct_samples is not None:
             settings = dataclasses.replace(settings, correct_samples=correct_samples)
         suits = set(settings.expected_segments)
@@ -714,14 +752,18 @@ def reestimate_file(
         with stream:
             writer = ChunkWriter(stream, f"margsuit {margsuit.__version__} reestimate")
             for name, values in contents.metadata.items():
-                if name != METADATA_NAME:
+                if name != METADATA_NAME and not (name == "sensor_calibration" and sensor_calibration is not None):
                     writer.add_metadata(name, values)
+            if sensor_calibration is not None:  # the one applied now, in place of the recorded one
+                writer.add_metadata("sensor_calibration", metadata_record(
+                    {"path": os.path.abspath(sensor_calibration_path), **sensor_calibration.to_dict()}))
             writer.add_metadata(METADATA_NAME, metadata_record({
                 "source": os.path.abspath(source),
                 "source_bytes": recording.size,
                 "filter_name": settings.filter_name,
                 "calibration": os.path.abspath(calibration_path) if calibration_path else "as recorded",
-                "sensor_calibration": os.path.abspath(sensor_calibration_path) if sensor_calibration_path else "none",
+                "sensor_calibration": (os.path.abspath(sensor_calibration_path) if sensor_calibration_path
+                                       else "as recorded" if settings.correct_samples is not None else "none"),
                 "root": settings.root,
                 "body": {"height_m": settings.body.height_m, "lengths": dict(settings.body.lengths)},
                 "margsuit_version": margsuit.__version__,
