@@ -57,6 +57,7 @@ def test_every_command_and_option_is_documented(monkeypatch, document):
     for name, parser in command_parsers(monkeypatch).items():
         assert f"margsuit {name}" in written, f"{document}: command {name}"
         for action in parser._actions:
-            for option in action.option_strings:
-                if option.startswith("--") and option != "--help":
-                    assert option in written, f"{document}: {name} {option}"
+            options = [o for o in action.option_strings if o not in ("-h", "--help")]
+            # documented under one of its names (-o or --output), as a whole word
+            if options:
+                assert any(re.search(rf"(?<![\w-]){re.escape(o)}(?![\w-])", written) for o in options), f"{document}: {name} {options}"
