@@ -83,3 +83,19 @@ def compiled_filters():
     from margsuit.estimator import warm_up
 
     warm_up()
+
+
+def start_margsuit(*args: str) -> tuple[subprocess.Popen, list[str]]:
+    """``margsuit ARGS`` started in the background; its output lines (stdout and stderr) collect
+    in the returned list as they come, so a test can watch the log while it runs
+    (``process.reader.join()`` once it has ended: every line is in)."""
+    import threading
+
+    process = subprocess.Popen(
+        margsuit_command(*map(str, args)),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    output: list[str] = []
+    process.reader = threading.Thread(target=lambda: output.extend(process.stdout), daemon=True)
+    process.reader.start()
+    return process, output

@@ -16,7 +16,7 @@ import pytest
 from margsuit.server.transport import bus, messages
 from margsuit.server.transport.messages import Orientation, Status
 
-from conftest import margsuit_command
+from conftest import margsuit_command, start_margsuit
 
 pytestmark = pytest.mark.slow
 
@@ -123,17 +123,11 @@ def test_a_second_ctrl_c_during_the_drain_still_finishes_the_file(tmp_path, endp
 
 
 def test_the_only_worker_killed_is_started_again_and_tracking_resumes(endpoint):
-    """kill -9 of the one worker of `--workers 1`: before, nothing ran the filters any more (while
-    the log said the other workers took over); now the stage is started again."""
+    """kill -9 of the one worker of `--workers 1`: the stage is started again and every segment gets
+    orientations from it."""
     from margsuit.skeleton.segments import SEGMENTS
 
-    process = subprocess.Popen(
-        margsuit_command("run", "--headless", "--duration", "40", "--workers", "1", "--listen", endpoint),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    output: list[str] = []
-    reader = threading.Thread(target=lambda: output.extend(process.stdout), daemon=True)
-    reader.start()
+    process, output = start_margsuit("run", "--headless", "--duration", "40", "--workers", "1", "--listen", endpoint)
     owners: dict[str, str] = {}
     pids: dict[str, int] = {}
     lock = threading.Lock()
@@ -179,7 +173,7 @@ def test_the_only_worker_killed_is_started_again_and_tracking_resumes(endpoint):
         finally:
             if process.poll() is None:
                 process.kill()
-        reader.join(timeout=5)
+        process.reader.join(timeout=5)
     log = "".join(output)
     assert process.returncode == 0, log[-3000:]
     assert "worker0" in log and "killed by signal 9; starting it again" in log, log[-3000:]

@@ -23,7 +23,7 @@ from margsuit.skeleton.calibration import Calibration
 from margsuit.skeleton.posture import contact_points, foot_points
 from margsuit.skeleton.segments import SEGMENTS
 
-from conftest import margsuit_command
+from conftest import margsuit_command, start_margsuit
 
 pytestmark = pytest.mark.slow
 BODY = BodyModel.from_height(1.75)  # the body model of a run without --body
@@ -110,13 +110,7 @@ def test_a_fixed_root_stands_the_avatar_over_the_origin(tmp_path, endpoint, run_
 
 def test_a_killed_worker_is_replaced_by_the_others(endpoint):
     """kill -9 one of three workers: within a second every segment gets orientations again."""
-    process = subprocess.Popen(
-        margsuit_command("run", "--headless", "--duration", "30", "--workers", "3", "--listen", endpoint),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    output: list[str] = []
-    reader = threading.Thread(target=lambda: output.extend(process.stdout), daemon=True)
-    reader.start()
+    process, output = start_margsuit("run", "--headless", "--duration", "30", "--workers", "3", "--listen", endpoint)
     last_seen: dict[str, float] = {}
     owner: dict[str, str] = {}
     pids: dict[str, int] = {}
@@ -169,7 +163,7 @@ def test_a_killed_worker_is_replaced_by_the_others(endpoint):
         except subprocess.TimeoutExpired:
             process.kill()
             raise
-        reader.join(timeout=5)
+        process.reader.join(timeout=5)
     assert process.returncode == 0, "".join(output)[-3000:]
     log = "".join(output)
     assert "died" in log or "left the pool" in log, log[-3000:]

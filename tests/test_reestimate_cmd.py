@@ -4,7 +4,6 @@ re-estimation; export on the result; bad input as one line; Ctrl-C leaves nothin
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 

@@ -14,7 +14,7 @@ from margsuit.server.transport import bus, messages
 from margsuit.errors import UserError
 from margsuit.server.recording.mcap_io import open_recording
 from margsuit.server.recording.mcap_io import MessageBlock
-from margsuit.server.recording.reestimate import CALIBRATION, Reestimation, Settings
+from margsuit.server.recording.reestimate import Reestimation, Settings
 from margsuit.server.recording.replay import Replayer, run_replay
 from margsuit.skeleton.body import BodyModel
 from margsuit.skeleton.calibration import Calibration

@@ -7,6 +7,7 @@ import os
 import threading
 import time
 
+from margsuit.server.cli.options import add_security_arguments
 from margsuit.server.recording.replay import (
     Replayer,
     check_speed,
@@ -14,8 +15,8 @@ from margsuit.server.recording.replay import (
     run_until_stopped,
     suits_of,
 )
-from margsuit.server.cli.options import add_security_arguments
 from margsuit.server.transport import bus, security
+from margsuit.skeleton.posture import ROOTS
 
 from margsuit.errors import UserError
 
@@ -32,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--root",
-        choices=("feet", "fixed"),
+        choices=ROOTS,
         default=None,
         help="for --reestimate: the avatar's root by foot contact or standing over the origin (default: as recorded, else feet)",
     )

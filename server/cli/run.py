@@ -6,8 +6,14 @@ import argparse
 
 from margsuit.server.cli.options import add_security_arguments
 from margsuit.server.pipeline import scheduling
-from margsuit.server.pipeline.config import DEFAULT_LISTEN, DEFAULT_LISTEN_TLS, RunConfig
+from margsuit.server.pipeline.config import (
+    DEFAULT_LISTEN,
+    DEFAULT_LISTEN_TLS,
+    RunConfig,
+)
 from margsuit.server.pipeline.supervisor import run
+from margsuit.skeleton.defaults import DEFAULT_HEIGHT_M, DEFAULT_ROOT
+from margsuit.skeleton.posture import ROOTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="calibration file: applied at start when it exists, written on every new calibration",
     )
     parser.add_argument("--body", metavar="FILE.toml", help="body model (segment lengths, m)")
-    parser.add_argument("--height", type=float, default=1.75, help="wearer's height, m, when no --body (default 1.75)")
+    parser.add_argument("--height", type=float, default=DEFAULT_HEIGHT_M, help=f"wearer's height, m, when no --body (default {DEFAULT_HEIGHT_M:g})")
     parser.add_argument(
         "--mapping",
         metavar="INDEX=SEGMENT,...",
@@ -83,8 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--root",
-        default="feet",
-        choices=("feet", "fixed"),
+        default=DEFAULT_ROOT,
+        choices=ROOTS,
         help="the avatar's root: feet = walks by foot contact, fixed = stands over the origin (default feet)",
     )
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from margsuit.server.transport import bus, security
 from margsuit.server.transport.security import BusSecurity
+from margsuit.skeleton.defaults import DEFAULT_HEIGHT_M, DEFAULT_ROOT
 
 from margsuit.errors import UserError
 
@@ -35,12 +36,12 @@ class RunConfig:
     calibrate: str | None = None  # "npose" | "tpose" | "npose+tpose" | "npose+forward_bend" | None
     calibration: str | None = None  # TOML file: loaded at start when it exists, saved on every calibration
     body: str | None = None  # TOML body model (segment lengths)
-    height_m: float = 1.75  # wearer's height when no body file is given
+    height_m: float = DEFAULT_HEIGHT_M  # wearer's height when no body file is given
     mapping: str | None = None  # serial source: "0=pelvis,1=torso,..." hub index -> segment
     speed: float = 1.0  # replay source only
     loop: bool = False  # replay source only
     priority: str = "auto"  # stage scheduling: auto | realtime | normal (server/pipeline/scheduling.py)
-    root: str = "feet"  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
+    root: str = DEFAULT_ROOT  # the avatar's root: by foot contact ("feet") or standing over the origin ("fixed")
     sensor_calibration: str | None = None  # TOML file of calibrate-sensors: applied to the samples before the filters
     credentials: str | None = None  # bus.toml (or its folder) of the server role: TLS and access control
     insecure: bool = False  # plain TCP beyond loopback, a viewer on a non-loopback host: the user said so
