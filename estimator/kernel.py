@@ -64,7 +64,12 @@ MAGNETIC_REFERENCE_AGE = 76  # s of undisturbed field averaged so far
 CANDIDATE_DIP = 77  # rad, a new field under test
 CANDIDATE_NORM = 78  # uT
 DISTURBED_DURATION = 79  # s the field has differed from the reference, steadily
-STATE_COLUMNS = 80
+MAGNETOMETER_OFFSET = 80  # (3) uT, hard iron b: an offset fixed in the sensor frame (m = field + b)
+OFFSET_FIELD_STRENGTH = 83  # uT, F of the offset filter: |m - b| = F
+OFFSET_FIELD_VERTICAL = 84  # uT, h of the offset filter: (m - b) . up_S = h = -F sin(dip)
+OFFSET_COVARIANCE = 85  # (25) 5 x 5 row-major, of [b, F, h]
+OFFSET_STARTED = 110  # flag: the offset filter has seen a field
+STATE_COLUMNS = 111
 
 # --- coefficients: the columns of the parameter row (flags are 0.0 / 1.0) -------------------------
 FIRST_APPROACH = 0  # flag: the 9-output filter (eqs. 16-19) instead of H = I
@@ -110,7 +115,13 @@ BIAS_LIMIT = 39  # (rad/s)^2
 REST_TIME = 40  # s
 ACCELEROMETER_VARIANCE = 41  # first approach: R of each normalised accelerometer component
 MAGNETOMETER_VARIANCE = 42  # first approach: R of each normalised magnetometer component
-COEFFICIENTS = 43
+GYROSCOPE_INPUT = 43  # flag: the bias-corrected gyro drives the prediction (not a rate measurement)
+ESTIMATE_MAGNETOMETER_OFFSET = 44  # flag
+OFFSET_WALK_VARIANCE = 45  # uT^2/s, random walk of b
+FIELD_WALK_VARIANCE = 46  # uT^2/s, random walk of F and h
+OFFSET_NOISE_DENSITY = 47  # uT^2 s: R = density / dt of each pseudo-measurement
+INITIAL_OFFSET_VARIANCE = 48  # uT^2, P0 of b (and of F, h)
+COEFFICIENTS = 49
 
 # scratch of a call (made once per call in update_rows, reused by every row; nothing in it
 # outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
@@ -182,6 +193,10 @@ def predict(s, c, dt, corrected, matrices):
     row (x) and matrices[PREDICTED] (P-); with the low-pass, the gyro's own q_I_S is integrated too."""
     decay = 1.0 - fading(dt, c[RATE_DECAY])  # Gauss-Markov rates: omega_k+1 = e^(-dt/tau) omega_k
     rate = (s[RATE], s[RATE + 1], s[RATE + 2])
+    gyroscope_input = c[GYROSCOPE_INPUT] != 0.0
+    if gyroscope_input:
+        decay = 1.0
+        rate = use_gyroscope_as_input(s, c, corrected)
     q = (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3])
     increment = increment_of((rate[0] * dt, rate[1] * dt, rate[2] * dt), c[EXACT_INTEGRATION])
     # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]]: dn+/domega = dt/2 n * [0, e_j],
@@ -226,6 +241,12 @@ def predict(s, c, dt, corrected, matrices):
             for j in range(STATE_SIZE):
                 predicted[i, j] += factor * transition[j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
+    if gyroscope_input:
+        rate_variance = 0.0
+        for i in range(3):  # the input is not a state: its block stays sigma_g^2 I, uncorrelated
+            for j in range(3, STATE_SIZE):
+                predicted[i, j] = 0.0
+                predicted[j, i] = 0.0
     for j in range(3):
         predicted[j, j] += rate_variance
     if c[WALK]:
@@ -236,6 +257,22 @@ def predict(s, c, dt, corrected, matrices):
             for b in range(4):
                 predicted[3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
             predicted[3 + a, 3 + a] += walk
+
+
+@njit
+def use_gyroscope_as_input(s, c, corrected):
+    """Departure from the paper (option gyroscope_input): the bias-corrected gyro of this sample is
+    the process input over its interval, omega = gyro - bias, instead of a measurement of the
+    Gauss-Markov rate predicted from the previous sample (which lags by one sample). Its noise
+    enters q through F: P_omega = sigma_g^2 I, uncorrelated with q, so that the F P F^T of predict
+    adds dn+/domega sigma_g^2 dn+/domega^T. Returns the rate that turns q."""
+    for i in range(3):
+        s[RATE + i] = corrected[i]
+        for j in range(STATE_SIZE):
+            s[COVARIANCE + STATE_SIZE * i + j] = 0.0
+            s[COVARIANCE + STATE_SIZE * j + i] = 0.0
+        s[COVARIANCE + STATE_SIZE * i + i] = c[GYROSCOPE_VARIANCE]
+    return (corrected[0], corrected[1], corrected[2])
 
 
 @njit
@@ -493,6 +530,78 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, innovation, matrices, b
 
 
 @njit
+def start_magnetometer_offset(s, c, field, up):
+    """The offset filter's first field: F = |m - b|, h = (m - b) . up_S with the b it has (0 for a
+    new filter), P0 = initial_offset_deviation^2 I."""
+    s[OFFSET_FIELD_STRENGTH] = math.sqrt(dot3(field, field))
+    s[OFFSET_FIELD_VERTICAL] = dot3(field, up)
+    for i in range(25):
+        s[OFFSET_COVARIANCE + i] = 0.0
+    for i in range(5):
+        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE]
+    s[OFFSET_STARTED] = 1.0
+
+
+@njit
+def offset_row_dot(s, a, jacobian):
+    """(P H^T)_a of the offset filter's P."""
+    row = OFFSET_COVARIANCE + 5 * a
+    return s[row] * jacobian[0] + s[row + 1] * jacobian[1] + s[row + 2] * jacobian[2] + s[row + 3] * jacobian[3] + s[row + 4] * jacobian[4]
+
+
+@njit
+def offset_measurement(s, jacobian, residual, noise):
+    """One scalar pseudo-measurement 0 = g(theta) of theta = [b, F, h], residual = -g(theta-),
+    jacobian = dg/dtheta: S = H P H^T + R, K = P H^T / S, theta += K residual, P -= K H P."""
+    ph = (offset_row_dot(s, 0, jacobian), offset_row_dot(s, 1, jacobian), offset_row_dot(s, 2, jacobian), offset_row_dot(s, 3, jacobian), offset_row_dot(s, 4, jacobian))
+    ph0, ph1, ph2, ph3, ph4 = ph
+    innovation_variance = jacobian[0] * ph0 + jacobian[1] * ph1 + jacobian[2] * ph2 + jacobian[3] * ph3 + jacobian[4] * ph4 + noise
+    scaled = residual / innovation_variance
+    for a in range(3):
+        s[MAGNETOMETER_OFFSET + a] += ph[a] * scaled
+    s[OFFSET_FIELD_STRENGTH] += ph3 * scaled
+    s[OFFSET_FIELD_VERTICAL] += ph4 * scaled
+    for a in range(5):  # P -= P H^T H P / S, written symmetric
+        for b in range(a, 5):
+            value = s[OFFSET_COVARIANCE + 5 * a + b] - (ph[a] * ph[b]) / innovation_variance
+            s[OFFSET_COVARIANCE + 5 * a + b] = value
+            s[OFFSET_COVARIANCE + 5 * b + a] = value
+
+
+@njit
+def update_magnetometer_offset(s, c, mag, dt):
+    """Departure from the paper (option magnetometer_offset): the hard-iron offset b (uT, fixed in
+    the sensor frame: an attached magnet, a battery) of m = M(q)^T f_E + b, beside the filter. The
+    earth field's strength F and dip are fixed in the earth frame, so as the sensor turns
+    |m - b| = F and (m - b) . up_S = h (= -F sin dip) pin b down. A small EKF of theta = [b, F, h],
+    each a random walk, with those two pseudo-measurements (residuals of 0), up_S = M(q)^T e_z
+    from the filter's estimate (inclination: gravity and gyro only), R = density / dt."""
+    w, x, y, z = s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]
+    up = (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z)
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    field = (mag[0] - offset[0], mag[1] - offset[1], mag[2] - offset[2])
+    if s[OFFSET_STARTED] == 0.0:
+        start_magnetometer_offset(s, c, field, up)
+        return
+    if not dt > 0.0:
+        return
+    # P += Q dt (random walks)
+    for a in range(3):
+        s[OFFSET_COVARIANCE + 6 * a] += c[OFFSET_WALK_VARIANCE] * dt
+    for a in range(3, 5):
+        s[OFFSET_COVARIANCE + 6 * a] += c[FIELD_WALK_VARIANCE] * dt
+    noise = c[OFFSET_NOISE_DENSITY] / min(dt, 0.1)  # one sample after a long interval is one sample
+    # |m - b| - F = 0: d/db = -(m - b)/|m - b|, d/dF = -1
+    strength = math.sqrt(dot3(field, field))
+    if strength > 1e-9:
+        direction = (field[0] / strength, field[1] / strength, field[2] / strength)
+        offset_measurement(s, (-direction[0], -direction[1], -direction[2], -1.0, 0.0), -(strength - s[OFFSET_FIELD_STRENGTH]), noise)
+    # (m - b) . up_S - h = 0: d/db = -up_S, d/dh = -1
+    field = (mag[0] - s[MAGNETOMETER_OFFSET], mag[1] - s[MAGNETOMETER_OFFSET + 1], mag[2] - s[MAGNETOMETER_OFFSET + 2])
+    offset_measurement(s, (-up[0], -up[1], -up[2], 0.0, -1.0), -(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]), noise)
+
+
+@njit
 def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, matrices, matrix, first, residual):
     """The paper's first approach: the measurement [gyro, acc, mag] normalised, 9 outputs with
     the nonlinear h(x) = [omega, M(q)^T g_E, M(q)^T m_E] (eqs. 16-19)."""
@@ -592,6 +701,10 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
         mag_square = dot3(m, m)
         usable = math.isfinite(dot3(g, g)) and math.isfinite(acc_square) and acc_square > 1e-18
         mag_usable = mag_valid[j] and math.isfinite(mag_square) and mag_square > 1e-18
+        raw = m
+        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable:  # the field without the hard iron
+            m = (m[0] - s[MAGNETOMETER_OFFSET], m[1] - s[MAGNETOMETER_OFFSET + 1], m[2] - s[MAGNETOMETER_OFFSET + 2])
+            mag_usable = dot3(m, m) > 1e-18
         if interval > MAX_INTERVAL_S:
             # after a minute without a sample the prediction means nothing (and beyond ~1e7 s its
             # covariance overflows): start afresh from this sample, keeping what was learnt
@@ -617,6 +730,8 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
                 first_approach_step(s, c, g, a, m, interval, mag_usable, matrices, matrix, first, residual)
             else:
                 track(s, c, g, a, m, interval, mag_usable, measured, innovation, matrices, body, earth, weights, fitted, matrix, inertial_matrix, fit_work)
+        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable:
+            update_magnetometer_offset(s, c, raw, interval)
         for k in range(4):
             q_out[j, k] = s[QUATERNION + k]
         for k in range(3):

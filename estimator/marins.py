@@ -57,6 +57,13 @@ class MarinsParams:
     rest_time: float = 1.0  # s, duration of rest before the bias is averaged
     bias_time: float = 10.0  # s, averaging time constant of the bias at rest (after a running mean)
     bias_limit: float = 0.05  # rad/s, largest bias accepted
+    # departures from the paper for fast motion and hard iron (kernel.py documents each step)
+    gyroscope_input: bool = False  # the bias-corrected gyro of each sample turns q (process input), not a rate measurement
+    magnetometer_offset: bool = False  # estimate a hard-iron offset fixed in the sensor frame and remove it
+    offset_walk: float = 0.3  # uT/sqrt(s), random walk of the offset (how fast a new magnet is learnt)
+    offset_field_walk: float = 0.05  # uT/sqrt(s), random walk of the offset filter's field strength and vertical
+    offset_noise: float = 0.5  # uT sqrt(s), noise density of its pseudo-measurements |m - b| = F, (m - b) . up = h
+    initial_offset_deviation: float = 20.0  # uT, P0 of the offset (and of F, h) on a filter's first field
 
 
 PAPER_PARAMS = MarinsParams()
@@ -137,6 +144,12 @@ def coefficients(p: MarinsParams, first_approach: bool = False) -> np.ndarray:
     c[k.REST_TIME] = p.rest_time
     c[k.ACCELEROMETER_VARIANCE] = FIRST_APPROACH_ACCELEROMETER_NOISE**2
     c[k.MAGNETOMETER_VARIANCE] = FIRST_APPROACH_MAGNETOMETER_NOISE**2
+    c[k.GYROSCOPE_INPUT] = p.gyroscope_input
+    c[k.ESTIMATE_MAGNETOMETER_OFFSET] = p.magnetometer_offset
+    c[k.OFFSET_WALK_VARIANCE] = p.offset_walk**2
+    c[k.FIELD_WALK_VARIANCE] = p.offset_field_walk**2
+    c[k.OFFSET_NOISE_DENSITY] = p.offset_noise**2
+    c[k.INITIAL_OFFSET_VARIANCE] = p.initial_offset_deviation**2
     return c
 
 
@@ -157,6 +170,10 @@ STATE_FIELDS = {
     "candidate_dip": (k.CANDIDATE_DIP, ()),
     "candidate_norm": (k.CANDIDATE_NORM, ()),
     "disturbed_duration": (k.DISTURBED_DURATION, ()),
+    "magnetometer_offset": (k.MAGNETOMETER_OFFSET, (3,)),
+    "offset_field": (k.OFFSET_FIELD_STRENGTH, (2,)),
+    "offset_covariance": (k.OFFSET_COVARIANCE, (5, 5)),
+    "offset_started": (k.OFFSET_STARTED, ()),
 }
 
 
@@ -180,6 +197,10 @@ class MarinsState:
     candidate_dip: np.ndarray  # (n,) rad, a new field under test
     candidate_norm: np.ndarray  # (n,) uT
     disturbed_duration: np.ndarray  # (n,) s the field has differed from the reference, steadily
+    magnetometer_offset: np.ndarray  # (n, 3) uT, hard iron b (m = field + b)
+    offset_field: np.ndarray  # (n, 2) uT, the offset filter's [F, h]: |m - b| = F, (m - b) . up_S = h
+    offset_covariance: np.ndarray  # (n, 5, 5) of [b, F, h]
+    offset_started: np.ndarray  # (n,) 1.0 once the offset filter has seen a field
 
     @classmethod
     def views(cls, rows: np.ndarray, initialised: np.ndarray) -> "MarinsState":
@@ -301,7 +322,8 @@ class MarinsBank:
 
     def restart(self, idx) -> None:
         """Start those filters afresh from their next sample, keeping what they learnt (gyroscope
-        bias, field dip and strength): the restart after more than MAX_INTERVAL_S without a sample."""
+        bias, field dip and strength, magnetometer offset): the restart after more than MAX_INTERVAL_S
+        without a sample."""
         self._initialised[self._indices(idx)] = False
 
     def get_state(self) -> MarinsState:
