@@ -46,6 +46,7 @@ from margsuit.estimator.algebra import (
 STATE_SIZE = 7
 LARGE_DEVIATION = 10.0  # rad, measurement deviation of an unusable direction (no information)
 MAX_INTERVAL_S = 60.0  # s without a usable sample after which a filter starts afresh from its next one
+OFFSET_FIELD_DEVIATION = 100.0  # uT, P0 of the offset filter's F and h: unknown
 
 # --- state: the columns of a filter's row --------------------------------------------------------
 RATE = 0  # (3) rad/s, the state's angular rate
@@ -69,7 +70,10 @@ OFFSET_FIELD_STRENGTH = 83  # uT, F of the offset filter: |m - b| = F
 OFFSET_FIELD_VERTICAL = 84  # uT, h of the offset filter: (m - b) . up_S = h = -F sin(dip)
 OFFSET_COVARIANCE = 85  # (25) 5 x 5 row-major, of [b, F, h]
 OFFSET_STARTED = 110  # flag: the offset filter has seen a field
-STATE_COLUMNS = 111
+OFFSET_MISFIT = 111  # flag: the last field did not fit |m - b| = F, (m - b) . up_S = h within offset_tolerance
+APPLIED_OFFSET = 112  # (3) uT, the offset removed from the field: b once it has fit for offset_settle_time
+OFFSET_FIT_DURATION = 115  # s the field has fit the offset filter without a misfit
+STATE_COLUMNS = 116
 
 # --- coefficients: the columns of the parameter row (flags are 0.0 / 1.0) -------------------------
 FIRST_APPROACH = 0  # flag: the 9-output filter (eqs. 16-19) instead of H = I
@@ -120,8 +124,11 @@ ESTIMATE_MAGNETOMETER_OFFSET = 44  # flag
 OFFSET_WALK_VARIANCE = 45  # uT^2/s, random walk of b
 FIELD_WALK_VARIANCE = 46  # uT^2/s, random walk of F and h
 OFFSET_NOISE_DENSITY = 47  # uT^2 s: R = density / dt of each pseudo-measurement
-INITIAL_OFFSET_VARIANCE = 48  # uT^2, P0 of b (and of F, h)
-COEFFICIENTS = 49
+INITIAL_OFFSET_VARIANCE = 48  # uT^2, P0 of b
+OFFSET_MISFIT_WALK_VARIANCE = 49  # uT^2/s, random walk of b while the field does not fit
+OFFSET_TOLERANCE = 50  # uT, a residual beyond it is a misfit
+OFFSET_SETTLE_TIME = 51  # s of fit before b is applied
+COEFFICIENTS = 52
 
 # scratch of a call (made once per call in update_rows, reused by every row; nothing in it
 # outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
@@ -532,14 +539,17 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, innovation, matrices, b
 @njit
 def start_magnetometer_offset(s, c, field, up):
     """The offset filter's first field: F = |m - b|, h = (m - b) . up_S with the b it has (0 for a
-    new filter), P0 = initial_offset_deviation^2 I."""
+    new filter); P0 = initial_offset_deviation^2 for b, OFFSET_FIELD_DEVIATION^2 for F and h
+    (unknown: at rest the data fix F + b . (m - b)/|m - b| and h + b . up_S, which then move F and
+    h, not b)."""
     s[OFFSET_FIELD_STRENGTH] = math.sqrt(dot3(field, field))
     s[OFFSET_FIELD_VERTICAL] = dot3(field, up)
     for i in range(25):
         s[OFFSET_COVARIANCE + i] = 0.0
     for i in range(5):
-        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE]
+        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE] if i < 3 else OFFSET_FIELD_DEVIATION**2
     s[OFFSET_STARTED] = 1.0
+    s[OFFSET_MISFIT] = 0.0
 
 
 @njit
@@ -585,14 +595,23 @@ def update_magnetometer_offset(s, c, mag, dt):
         return
     if not dt > 0.0:
         return
-    # P += Q dt (random walks)
+    # P += Q dt (random walks; b walks fast while the field does not fit: a new magnet)
+    walk = c[OFFSET_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if s[OFFSET_MISFIT] != 0.0 else 0.0)
     for a in range(3):
-        s[OFFSET_COVARIANCE + 6 * a] += c[OFFSET_WALK_VARIANCE] * dt
+        s[OFFSET_COVARIANCE + 6 * a] += walk * dt
     for a in range(3, 5):
         s[OFFSET_COVARIANCE + 6 * a] += c[FIELD_WALK_VARIANCE] * dt
     noise = c[OFFSET_NOISE_DENSITY] / min(dt, 0.1)  # one sample after a long interval is one sample
     # |m - b| - F = 0: d/db = -(m - b)/|m - b|, d/dF = -1
     strength = math.sqrt(dot3(field, field))
+    misfit = abs(strength - s[OFFSET_FIELD_STRENGTH]) > c[OFFSET_TOLERANCE] or abs(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]) > c[OFFSET_TOLERANCE]
+    s[OFFSET_MISFIT] = 1.0 if misfit else 0.0
+    # b is applied once the field has fit it steadily: a magnet passed by (fixed in the earth
+    # frame, not in the sensor's) moves b while it misfits, and b must fit again before it counts
+    s[OFFSET_FIT_DURATION] = 0.0 if misfit else s[OFFSET_FIT_DURATION] + dt
+    if s[OFFSET_FIT_DURATION] > c[OFFSET_SETTLE_TIME]:
+        for a in range(3):
+            s[APPLIED_OFFSET + a] = s[MAGNETOMETER_OFFSET + a]
     if strength > 1e-9:
         direction = (field[0] / strength, field[1] / strength, field[2] / strength)
         offset_measurement(s, (-direction[0], -direction[1], -direction[2], -1.0, 0.0), -(strength - s[OFFSET_FIELD_STRENGTH]), noise)
@@ -703,7 +722,7 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
         mag_usable = mag_valid[j] and math.isfinite(mag_square) and mag_square > 1e-18
         raw = m
         if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable:  # the field without the hard iron
-            m = (m[0] - s[MAGNETOMETER_OFFSET], m[1] - s[MAGNETOMETER_OFFSET + 1], m[2] - s[MAGNETOMETER_OFFSET + 2])
+            m = (m[0] - s[APPLIED_OFFSET], m[1] - s[APPLIED_OFFSET + 1], m[2] - s[APPLIED_OFFSET + 2])
             mag_usable = dot3(m, m) > 1e-18
         if interval > MAX_INTERVAL_S:
             # after a minute without a sample the prediction means nothing (and beyond ~1e7 s its

@@ -60,10 +60,13 @@ class MarinsParams:
     # departures from the paper for fast motion and hard iron (kernel.py documents each step)
     gyroscope_input: bool = False  # the bias-corrected gyro of each sample turns q (process input), not a rate measurement
     magnetometer_offset: bool = False  # estimate a hard-iron offset fixed in the sensor frame and remove it
-    offset_walk: float = 0.3  # uT/sqrt(s), random walk of the offset (how fast a new magnet is learnt)
+    offset_walk: float = 0.02  # uT/sqrt(s), random walk of the offset while the field fits
+    offset_misfit_walk: float = 3.0  # uT/sqrt(s), random walk of the offset while it does not (a new magnet is learnt)
+    offset_tolerance: float = 5.0  # uT, residual of |m - b| = F or (m - b) . up = h beyond which the field does not fit
+    offset_settle_time: float = 3.0  # s the field must fit the estimated offset before it is applied
     offset_field_walk: float = 0.05  # uT/sqrt(s), random walk of the offset filter's field strength and vertical
     offset_noise: float = 0.5  # uT sqrt(s), noise density of its pseudo-measurements |m - b| = F, (m - b) . up = h
-    initial_offset_deviation: float = 20.0  # uT, P0 of the offset (and of F, h) on a filter's first field
+    initial_offset_deviation: float = 2.0  # uT, P0 of the offset on a filter's first field (prior: 0)
 
 
 PAPER_PARAMS = MarinsParams()
@@ -150,6 +153,9 @@ def coefficients(p: MarinsParams, first_approach: bool = False) -> np.ndarray:
     c[k.FIELD_WALK_VARIANCE] = p.offset_field_walk**2
     c[k.OFFSET_NOISE_DENSITY] = p.offset_noise**2
     c[k.INITIAL_OFFSET_VARIANCE] = p.initial_offset_deviation**2
+    c[k.OFFSET_MISFIT_WALK_VARIANCE] = p.offset_misfit_walk**2
+    c[k.OFFSET_TOLERANCE] = p.offset_tolerance
+    c[k.OFFSET_SETTLE_TIME] = p.offset_settle_time
     return c
 
 
@@ -174,6 +180,9 @@ STATE_FIELDS = {
     "offset_field": (k.OFFSET_FIELD_STRENGTH, (2,)),
     "offset_covariance": (k.OFFSET_COVARIANCE, (5, 5)),
     "offset_started": (k.OFFSET_STARTED, ()),
+    "offset_misfit": (k.OFFSET_MISFIT, ()),
+    "applied_offset": (k.APPLIED_OFFSET, (3,)),
+    "offset_fit_duration": (k.OFFSET_FIT_DURATION, ()),
 }
 
 
@@ -201,6 +210,9 @@ class MarinsState:
     offset_field: np.ndarray  # (n, 2) uT, the offset filter's [F, h]: |m - b| = F, (m - b) . up_S = h
     offset_covariance: np.ndarray  # (n, 5, 5) of [b, F, h]
     offset_started: np.ndarray  # (n,) 1.0 once the offset filter has seen a field
+    offset_misfit: np.ndarray  # (n,) 1.0 while the field does not fit the offset filter (b walks fast)
+    applied_offset: np.ndarray  # (n, 3) uT, the offset removed from the field (b once it has fit a while)
+    offset_fit_duration: np.ndarray  # (n,) s the field has fit the offset filter
 
     @classmethod
     def views(cls, rows: np.ndarray, initialised: np.ndarray) -> "MarinsState":
