@@ -1,4 +1,4 @@
-"""Orientation accuracy on the real BROAD recordings, our filters beside the peers, one run.
+"""Orientation accuracy on the real BROAD recordings, tuned honestly: leave-one-trial-out, beside VQF.
 
 BROAD: Laidig, Caruso, Cereatti, Seel, Data 6(7):72, 2021 (CC-BY-4.0); 8 of its trials are in
 ../shared/data/broad. Metric (the benchmark's): e = q_est * conj(q_true); total 2 acos|e_w|,
@@ -6,16 +6,27 @@ heading 2 atan|e_z / e_w|, inclination 2 acos sqrt(e_w^2 + e_z^2); RMSE in degre
 movement samples, per trial, then the mean over trials. Every filter must output q_E_S in ENU
 with magnetic north itself; each peer's documented convention is converted once, below.
 
-    python benchmarks/bench_estimator_accuracy.py [--filters marins,vqf] [--ablation] [--reference]
+The headline is cross-validated: every configuration of a small grid (GRID, over the few
+parameters that matter) runs every trial once through ``estimate_recording``; for each trial the
+configuration with the least mean total RMSE on the other seven is chosen and scored on it (no
+per-trial settings). That leave-one-out figure is printed per trial and per BROAD category beside
+VQF 9D's (vqf package, defaults) from the same run and beside the fixed defaults
+(REAL_SENSOR_PARAMS, the configuration the same protocol picks on all eight), with each fold's
+choice as its distance from the defaults.
 
-``--reference`` also runs the numpy reference of the paper's filter (estimator/reference.py) over
-every full trial and prints its largest difference from the compiled ``marins-paper``.
+    python benchmarks/bench_estimator_accuracy.py [--no-loo] [--filters marins,vqf] [--ablation] [--reference]
+
+``--filters`` adds a table of named filters and peers (default: ours and VQF); ``--ablation``
+runs the default filter with each option switched off alone; ``--reference`` runs the numpy
+reference of the paper's filter (estimator/reference.py) over every full trial and prints its
+largest difference from the compiled ``marins-paper``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import time
 from pathlib import Path
@@ -26,6 +37,7 @@ from margsuit.estimator import FILTERS, REAL_SENSOR_PARAMS, estimate_recording, 
 from margsuit.estimator import quaternion as quat
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "broad"
+TRIALS_JSON = DATA / "trials.json"
 OURS = ("marins-paper", "marins")
 PEERS = ("vqf", "imufusion", "ahrs-ekf", "ahrs-madgwick")
 STANDARD_GRAVITY = 9.81  # m/s^2 per g, for imufusion
@@ -145,18 +157,118 @@ ABLATIONS = {
     "marins without magnetic rejection": dict(magnetic_norm_tolerance=0.0, magnetic_dip_tolerance=0.0),
     "marins without gyroscope bias": dict(gyroscope_bias=False),
     "marins with Euler integration": dict(exact_integration=False),
-    "marins with tau = 1 s": dict(rate_time_constant=1.0),
+    "marins with tau = 1 s, gyro as rate measurement": dict(rate_time_constant=1.0, gyroscope_input=False),
+    "marins, gyro as rate measurement (paper)": dict(gyroscope_input=False),
+    "marins without magnetometer offset": dict(magnetometer_offset=False),
 }
+
+
+# The tuning grid: each entry is a list of settings (dicts of MarinsParams fields) for one
+# dimension; a configuration is one setting of each, over REAL_SENSOR_PARAMS. Kept small (every
+# configuration runs all trials): the fit of heading and inclination (their deviations set the
+# correction time constants against orientation_walk), the accelerometer low-pass, the gyro as
+# input or as the paper's rate measurement, and the magnetometer offset filter.
+GRID: dict[str, list[dict]] = {
+    "gyroscope": [dict(gyroscope_input=True), dict(gyroscope_input=False)],
+    "offset": [
+        dict(magnetometer_offset=False),
+        dict(magnetometer_offset=True, offset_walk=0.002, offset_settle_time=10.0),
+        dict(magnetometer_offset=True, offset_walk=0.002, offset_settle_time=20.0),
+    ],
+    "heading_noise": [dict(heading_noise=v) for v in (1.0, 2.0, 4.0)],
+    "inclination_noise": [dict(inclination_noise=v) for v in (0.1, 0.2, 0.4)],
+    "acceleration_lowpass_time": [dict(acceleration_lowpass_time=v) for v in (1.5, 3.0, 6.0)],
+}
+
+
+def grid_configurations(grid: dict[str, list[dict]] = GRID) -> list[dict]:
+    """Every combination of one setting per dimension, as one dict of MarinsParams fields."""
+    return [{key: value for setting in combination for key, value in setting.items()} for combination in itertools.product(*grid.values())]
+
+
+def category(name: str, groups: dict[str, list[str]]) -> str:
+    """The BROAD category of a trial: motion and speed when undisturbed, else the disturbance."""
+    g = groups[name]
+    if "undisturbed" in g:
+        return "undisturbed " + next(x for x in ("slow", "fast") if x in g) + " " + next(x for x in ("rotation", "translation", "combined") if x in g)
+    return next(x for x in g if x not in ("all_trials", "disturbed")).replace("_", " ")
+
+
+def trial_groups() -> dict[str, list[str]]:
+    return {name: value["groups"] for name, value in json.loads(TRIALS_JSON.read_text())["trials"].items()}
+
+
+def distance_from_defaults(change: dict) -> str:
+    """The fields of a configuration that differ from REAL_SENSOR_PARAMS, 'name default->chosen'."""
+    differences = [f"{key} {getattr(REAL_SENSOR_PARAMS, key)}->{value}" for key, value in change.items() if getattr(REAL_SENSOR_PARAMS, key) != value]
+    return ", ".join(differences) if differences else "= defaults"
+
+
+def leave_one_out(trials: list[dict]) -> dict:
+    """Every grid configuration over every trial, then for each trial the configuration best on the
+    other trials (mean total RMSE), scored on it. Returns the per-trial errors and choices."""
+    configurations = grid_configurations()
+    start = time.perf_counter()
+    scores = np.empty((len(configurations), len(trials), 3))  # (configuration, trial, [total, heading, inclination])
+    for i, change in enumerate(configurations):
+        estimates = run_ours("marins", trials, dataclasses.replace(REAL_SENSOR_PARAMS, **change))
+        scores[i] = [errors(q, t["opt_quat"], t["movement"].astype(bool)) for q, t in zip(estimates, trials)]
+    seconds = time.perf_counter() - start
+    folds = []
+    for held_out in range(len(trials)):
+        others = [j for j in range(len(trials)) if j != held_out]
+        best = int(np.argmin(scores[:, others, 0].mean(axis=1)))
+        folds.append({"trial": trials[held_out]["name"], "errors": scores[best, held_out].tolist(), "choice": configurations[best], "tuned_mean": float(scores[best, others, 0].mean())})
+    everywhere = int(np.argmin(scores[:, :, 0].mean(axis=1)))
+    return {"folds": folds, "all_trials_choice": configurations[everywhere], "configurations": len(configurations), "seconds": seconds}
+
+
+def print_headline(trials: list[dict], loo: dict, defaults: list, vqf: list) -> dict:
+    """Per trial and per category: leave-one-out marins, the fixed defaults, VQF 9D (total, heading, inclination)."""
+    groups = trial_groups()
+    names = [t["name"] for t in trials]
+    rows = {"marins LOO": [f["errors"] for f in loo["folds"]], "marins defaults": defaults, "VQF 9D": vqf}
+    print(f"\nLeave-one-trial-out over {len(trials)} trials, {loo['configurations']} configurations ({loo['seconds']:.0f} s); total / heading / inclination RMSE, deg")
+    header = f"{'trial':38s} {'category':30s}" + "".join(f" {label:>18s}" for label in rows)
+    print(header)
+    for j, name in enumerate(names):
+        print(f"{name:38s} {category(name, groups):30s}" + "".join(f"  {r[j][0]:5.2f} {r[j][1]:5.2f} {r[j][2]:4.2f}" for r in rows.values()))
+    means = {label: np.mean(r, axis=0) for label, r in rows.items()}
+    print(f"{'mean':38s} {'':30s}" + "".join(f"  {m[0]:5.2f} {m[1]:5.2f} {m[2]:4.2f}" for m in means.values()))
+    print(f"\n{'category (dev trials)':42s}" + "".join(f" {label:>16s}" for label in rows) + "  LOO / VQF")
+    categories: dict[str, list[int]] = {}
+    for j, name in enumerate(names):
+        categories.setdefault(category(name, groups), []).append(j)
+    for label in ("undisturbed", "disturbed", "rotation", "translation", "slow", "fast"):
+        categories[f"all {label}"] = [j for j, name in enumerate(names) if label in groups[name]]
+    for label, members in categories.items():
+        if not members:
+            continue
+        values = [float(np.mean([r[j][0] for j in members])) for r in rows.values()]
+        print(f"{label + f' ({len(members)})':42s}" + "".join(f" {v:16.2f}" for v in values) + f"  {values[0] / values[2]:8.2f}")
+    print("\nEach fold's choice (tuned on the other trials), as its distance from the defaults:")
+    for fold in loo["folds"]:
+        print(f"  {fold['trial'][:34]:34s} {distance_from_defaults(fold['choice'])}")
+    print(f"  {'(all trials: the defaults)':34s} {distance_from_defaults(loo['all_trials_choice'])}")
+    return {"rows": {label: dict(zip(names, r)) for label, r in rows.items()}, "folds": loo["folds"], "all_trials_choice": loo["all_trials_choice"]}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--filters", default=",".join(OURS + PEERS), help="comma-separated filters to run")
+    parser.add_argument("--filters", default="marins-paper,marins,vqf", help="comma-separated filters to run (all: " + ",".join(OURS + PEERS) + ")")
+    parser.add_argument("--no-loo", action="store_true", help="skip the leave-one-out headline")
     parser.add_argument("--ablation", action="store_true", help="also run marins with each addition switched off")
     parser.add_argument("--reference", action="store_true", help="also hold marins-paper to the numpy reference on every full trial")
     parser.add_argument("--json", type=Path, help="write the per-trial figures here")
     args = parser.parse_args(argv)
     trials = load_trials()
+    table = {}
+    print(f"BROAD, {len(trials)} trials: {', '.join(t['name'] for t in trials)}")
+    if not args.no_loo:
+        defaults = [errors(q, t["opt_quat"], t["movement"].astype(bool)) for q, t in zip(run_ours("marins", trials), trials)]
+        vqf = [errors(run_vqf(t), t["opt_quat"], t["movement"].astype(bool)) for t in trials]
+        table["leave-one-out"] = print_headline(trials, leave_one_out(trials), defaults, vqf)
+        print()
     names = [name for name in args.filters.split(",") if name]
     runs: dict[str, callable] = {}
     for name in names:
@@ -170,17 +282,16 @@ def main(argv: list[str] | None = None) -> int:
         for label, change in ABLATIONS.items():
             runs[label] = lambda change=change: run_ours("marins", trials, dataclasses.replace(REAL_SENSOR_PARAMS, **change))
 
-    print(f"BROAD, {len(trials)} trials: {', '.join(t['name'] for t in trials)}")
-    print(f"{'filter':42s} {'total':>7s} {'heading':>8s} {'inclin.':>8s} {'seconds':>8s}   (mean RMSE over trials, deg)")
-    table = {}
+    print(f"{'filter':42s} {'total':>7s} {'heading':>8s} {'inclin.':>8s} {'seconds':>8s}   (mean RMSE over trials, deg; then total per trial)")
     for label, run in runs.items():
         start = time.perf_counter()
         estimates = run()
         seconds = time.perf_counter() - start
         per_trial = [errors(q, t["opt_quat"], t["movement"].astype(bool)) for q, t in zip(estimates, trials)]
         mean = np.mean(per_trial, axis=0)
+        print_trials = " ".join(f"{e[0]:5.2f}" for e in per_trial)
         table[label] = {"mean": mean.tolist(), "trials": {t["name"]: e for t, e in zip(trials, per_trial)}}
-        print(f"{label:42s} {mean[0]:7.2f} {mean[1]:8.2f} {mean[2]:8.2f} {seconds:8.1f}", flush=True)
+        print(f"{label:42s} {mean[0]:7.2f} {mean[1]:8.2f} {mean[2]:8.2f} {seconds:8.1f}   {print_trials}", flush=True)
     if args.reference:
         start = time.perf_counter()
         differences = reference_differences(trials)

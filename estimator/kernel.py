@@ -47,6 +47,7 @@ STATE_SIZE = 7
 LARGE_DEVIATION = 10.0  # rad, measurement deviation of an unusable direction (no information)
 MAX_INTERVAL_S = 60.0  # s without a usable sample after which a filter starts afresh from its next one
 OFFSET_FIELD_DEVIATION = 100.0  # uT, P0 of the offset filter's F and h: unknown
+HEADING_RESET_VARIANCE = LARGE_DEVIATION**2  # rad^2, added to the heading when a new magnetometer offset is applied
 
 # --- state: the columns of a filter's row --------------------------------------------------------
 RATE = 0  # (3) rad/s, the state's angular rate
@@ -66,7 +67,7 @@ CANDIDATE_DIP = 77  # rad, a new field under test
 CANDIDATE_NORM = 78  # uT
 DISTURBED_DURATION = 79  # s the field has differed from the reference, steadily
 MAGNETOMETER_OFFSET = 80  # (3) uT, hard iron b: an offset fixed in the sensor frame (m = field + b)
-OFFSET_FIELD_STRENGTH = 83  # uT, F of the offset filter: |m - b| = F
+OFFSET_FIELD_SQUARE = 83  # uT^2, k = F^2 - |b|^2 of the offset filter (F: |m - b| = F)
 OFFSET_FIELD_VERTICAL = 84  # uT, h of the offset filter: (m - b) . up_S = h = -F sin(dip)
 OFFSET_COVARIANCE = 85  # (25) 5 x 5 row-major, of [b, F, h]
 OFFSET_STARTED = 110  # flag: the offset filter has seen a field
@@ -537,17 +538,20 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, innovation, matrices, b
 
 
 @njit
-def start_magnetometer_offset(s, c, field, up):
-    """The offset filter's first field: F = |m - b|, h = (m - b) . up_S with the b it has (0 for a
-    new filter); P0 = initial_offset_deviation^2 for b, OFFSET_FIELD_DEVIATION^2 for F and h
-    (unknown: at rest the data fix F + b . (m - b)/|m - b| and h + b . up_S, which then move F and
-    h, not b)."""
-    s[OFFSET_FIELD_STRENGTH] = math.sqrt(dot3(field, field))
+def start_magnetometer_offset(s, c, mag, up):
+    """The offset filter's first field, with the b it has (0 for a new filter): k = |m - b|^2 - |b|^2,
+    h = (m - b) . up_S; P0 = initial_offset_deviation^2 for b, OFFSET_FIELD_DEVIATION for F (as
+    k: 2 F dF) and h: unknown, so that at rest the data move k and h, not b."""
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    field = (mag[0] - offset[0], mag[1] - offset[1], mag[2] - offset[2])
+    s[OFFSET_FIELD_SQUARE] = dot3(field, field) - dot3(offset, offset)
     s[OFFSET_FIELD_VERTICAL] = dot3(field, up)
     for i in range(25):
         s[OFFSET_COVARIANCE + i] = 0.0
-    for i in range(5):
-        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE] if i < 3 else OFFSET_FIELD_DEVIATION**2
+    for i in range(3):
+        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE]
+    s[OFFSET_COVARIANCE + 18] = (2.0 * math.sqrt(dot3(field, field)) * OFFSET_FIELD_DEVIATION) ** 2
+    s[OFFSET_COVARIANCE + 24] = OFFSET_FIELD_DEVIATION**2
     s[OFFSET_STARTED] = 1.0
     s[OFFSET_MISFIT] = 0.0
 
@@ -561,15 +565,15 @@ def offset_row_dot(s, a, jacobian):
 
 @njit
 def offset_measurement(s, jacobian, residual, noise):
-    """One scalar pseudo-measurement 0 = g(theta) of theta = [b, F, h], residual = -g(theta-),
-    jacobian = dg/dtheta: S = H P H^T + R, K = P H^T / S, theta += K residual, P -= K H P."""
+    """One scalar linear measurement y = H theta of theta = [b, k, h], residual = y - H theta-,
+    jacobian = H: S = H P H^T + R, K = P H^T / S, theta += K residual, P -= K H P."""
     ph = (offset_row_dot(s, 0, jacobian), offset_row_dot(s, 1, jacobian), offset_row_dot(s, 2, jacobian), offset_row_dot(s, 3, jacobian), offset_row_dot(s, 4, jacobian))
     ph0, ph1, ph2, ph3, ph4 = ph
     innovation_variance = jacobian[0] * ph0 + jacobian[1] * ph1 + jacobian[2] * ph2 + jacobian[3] * ph3 + jacobian[4] * ph4 + noise
     scaled = residual / innovation_variance
     for a in range(3):
         s[MAGNETOMETER_OFFSET + a] += ph[a] * scaled
-    s[OFFSET_FIELD_STRENGTH] += ph3 * scaled
+    s[OFFSET_FIELD_SQUARE] += ph3 * scaled
     s[OFFSET_FIELD_VERTICAL] += ph4 * scaled
     for a in range(5):  # P -= P H^T H P / S, written symmetric
         for b in range(a, 5):
@@ -583,41 +587,65 @@ def update_magnetometer_offset(s, c, mag, dt):
     """Departure from the paper (option magnetometer_offset): the hard-iron offset b (uT, fixed in
     the sensor frame: an attached magnet, a battery) of m = M(q)^T f_E + b, beside the filter. The
     earth field's strength F and dip are fixed in the earth frame, so as the sensor turns
-    |m - b| = F and (m - b) . up_S = h (= -F sin dip) pin b down. A small EKF of theta = [b, F, h],
-    each a random walk, with those two pseudo-measurements (residuals of 0), up_S = M(q)^T e_z
-    from the filter's estimate (inclination: gravity and gyro only), R = density / dt."""
+    |m - b| = F and (m - b) . up_S = h (= -F sin dip) pin b down. Both are linear in
+    theta = [b, k = F^2 - |b|^2, h]: m . m = 2 m . b + k and m . up_S = up_S . b + h (the sphere
+    fit, and the dip), so a small linear Kalman filter of theta (random walks) converges from any
+    start; up_S = M(q)^T e_z from the filter's estimate (inclination: gravity and gyro only).
+    R = density / dt per measurement (the first scaled by (2 |m - b|)^2). While the field does not
+    fit within offset_tolerance, b walks fast (a new magnet); b is applied once it has fit for
+    offset_settle_time (a magnet passed by, fixed in the earth frame, must not count). Returns
+    whether the applied offset moved by more than offset_tolerance (the heading is then forgotten)."""
     w, x, y, z = s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]
     up = (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z)
+    if s[OFFSET_STARTED] == 0.0:
+        start_magnetometer_offset(s, c, mag, up)
+        return False
+    if not dt > 0.0:
+        return False
     offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
     field = (mag[0] - offset[0], mag[1] - offset[1], mag[2] - offset[2])
-    if s[OFFSET_STARTED] == 0.0:
-        start_magnetometer_offset(s, c, field, up)
-        return
-    if not dt > 0.0:
-        return
-    # P += Q dt (random walks; b walks fast while the field does not fit: a new magnet)
-    walk = c[OFFSET_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if s[OFFSET_MISFIT] != 0.0 else 0.0)
+    strength = math.sqrt(dot3(field, field))
+    expected = math.sqrt(max(s[OFFSET_FIELD_SQUARE] + dot3(offset, offset), 0.0))  # F
+    misfit = abs(strength - expected) > c[OFFSET_TOLERANCE] or abs(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]) > c[OFFSET_TOLERANCE]
+    s[OFFSET_MISFIT] = 1.0 if misfit else 0.0
+    # P += Q dt: random walks (k follows b, dk = -2 b . db, and F, dk = 2 F dF); while the field
+    # misfits, all of theta walks fast: a new magnet, or a field learnt with one
+    walk = c[OFFSET_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if misfit else 0.0)
+    field_walk = c[FIELD_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if misfit else 0.0)
     for a in range(3):
         s[OFFSET_COVARIANCE + 6 * a] += walk * dt
-    for a in range(3, 5):
-        s[OFFSET_COVARIANCE + 6 * a] += c[FIELD_WALK_VARIANCE] * dt
+    s[OFFSET_COVARIANCE + 18] += 4.0 * (dot3(offset, offset) * walk + expected * expected * field_walk) * dt
+    s[OFFSET_COVARIANCE + 24] += field_walk * dt
     noise = c[OFFSET_NOISE_DENSITY] / min(dt, 0.1)  # one sample after a long interval is one sample
-    # |m - b| - F = 0: d/db = -(m - b)/|m - b|, d/dF = -1
-    strength = math.sqrt(dot3(field, field))
-    misfit = abs(strength - s[OFFSET_FIELD_STRENGTH]) > c[OFFSET_TOLERANCE] or abs(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]) > c[OFFSET_TOLERANCE]
-    s[OFFSET_MISFIT] = 1.0 if misfit else 0.0
-    # b is applied once the field has fit it steadily: a magnet passed by (fixed in the earth
-    # frame, not in the sensor's) moves b while it misfits, and b must fit again before it counts
+    # m . m = 2 m . b + k, its noise 2 |m - b| that of m
+    offset_measurement(s, (2.0 * mag[0], 2.0 * mag[1], 2.0 * mag[2], 1.0, 0.0), dot3(mag, mag) - 2.0 * dot3(mag, offset) - s[OFFSET_FIELD_SQUARE], 4.0 * strength * strength * noise)
+    # m . up_S = up_S . b + h
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    offset_measurement(s, (up[0], up[1], up[2], 0.0, 1.0), dot3(mag, up) - dot3(up, offset) - s[OFFSET_FIELD_VERTICAL], noise)
+    # b is applied once the field has fit it steadily, and the field reference (strength, dip)
+    # becomes the offset filter's, consistent with it
     s[OFFSET_FIT_DURATION] = 0.0 if misfit else s[OFFSET_FIT_DURATION] + dt
+    jump = False
     if s[OFFSET_FIT_DURATION] > c[OFFSET_SETTLE_TIME]:
+        change = 0.0
         for a in range(3):
+            change += (s[MAGNETOMETER_OFFSET + a] - s[APPLIED_OFFSET + a]) ** 2
             s[APPLIED_OFFSET + a] = s[MAGNETOMETER_OFFSET + a]
-    if strength > 1e-9:
-        direction = (field[0] / strength, field[1] / strength, field[2] / strength)
-        offset_measurement(s, (-direction[0], -direction[1], -direction[2], -1.0, 0.0), -(strength - s[OFFSET_FIELD_STRENGTH]), noise)
-    # (m - b) . up_S - h = 0: d/db = -up_S, d/dh = -1
-    field = (mag[0] - s[MAGNETOMETER_OFFSET], mag[1] - s[MAGNETOMETER_OFFSET + 1], mag[2] - s[MAGNETOMETER_OFFSET + 2])
-    offset_measurement(s, (-up[0], -up[1], -up[2], 0.0, -1.0), -(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]), noise)
+        jump = change > c[OFFSET_TOLERANCE] ** 2
+        if c[ESTIMATE_MAGNETIC_REFERENCE] and expected > 0.0:
+            s[MAGNETIC_NORM] = expected
+            s[MAGNETIC_DIP] = math.asin(min(max(-s[OFFSET_FIELD_VERTICAL] / expected, -1.0), 1.0))
+    return jump
+
+
+@njit
+def forget_heading(s):
+    """P_q += 1/4 HEADING_RESET_VARIANCE (e_z q)(e_z q)^T: the heading becomes uncertain (the next fits
+    set it), the inclination is kept."""
+    heading_direction = multiply((0.0, 0.0, 0.0, 1.0), (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
+    for a in range(4):
+        for b in range(4):
+            s[COVARIANCE + STATE_SIZE * (3 + a) + 3 + b] += 0.25 * HEADING_RESET_VARIANCE * (heading_direction[a] * heading_direction[b])
 
 
 @njit
@@ -749,8 +777,8 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
                 first_approach_step(s, c, g, a, m, interval, mag_usable, matrices, matrix, first, residual)
             else:
                 track(s, c, g, a, m, interval, mag_usable, measured, innovation, matrices, body, earth, weights, fitted, matrix, inertial_matrix, fit_work)
-        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable:
-            update_magnetometer_offset(s, c, raw, interval)
+        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable and update_magnetometer_offset(s, c, raw, interval):
+            forget_heading(s)  # a new offset: the heading may have been built on the old one
         for k in range(4):
             q_out[j, k] = s[QUATERNION + k]
         for k in range(3):

@@ -60,13 +60,13 @@ class MarinsParams:
     # departures from the paper for fast motion and hard iron (kernel.py documents each step)
     gyroscope_input: bool = False  # the bias-corrected gyro of each sample turns q (process input), not a rate measurement
     magnetometer_offset: bool = False  # estimate a hard-iron offset fixed in the sensor frame and remove it
-    offset_walk: float = 0.02  # uT/sqrt(s), random walk of the offset while the field fits
+    offset_walk: float = 0.002  # uT/sqrt(s), random walk of the offset while the field fits
     offset_misfit_walk: float = 3.0  # uT/sqrt(s), random walk of the offset while it does not (a new magnet is learnt)
     offset_tolerance: float = 5.0  # uT, residual of |m - b| = F or (m - b) . up = h beyond which the field does not fit
-    offset_settle_time: float = 3.0  # s the field must fit the estimated offset before it is applied
+    offset_settle_time: float = 10.0  # s the field must fit the estimated offset before it is applied
     offset_field_walk: float = 0.05  # uT/sqrt(s), random walk of the offset filter's field strength and vertical
     offset_noise: float = 0.5  # uT sqrt(s), noise density of its pseudo-measurements |m - b| = F, (m - b) . up = h
-    initial_offset_deviation: float = 2.0  # uT, P0 of the offset on a filter's first field (prior: 0)
+    initial_offset_deviation: float = 0.5  # uT, P0 of the offset on a filter's first field (prior: 0)
 
 
 PAPER_PARAMS = MarinsParams()
@@ -86,12 +86,16 @@ REAL_SENSOR_PARAMS = MarinsParams(
     magnetometer_weight=0.05,
     fit_iterations=1,
     decoupled_noise=True,
-    inclination_noise=0.2,
-    heading_noise=2.0,
+    inclination_noise=0.4,  # (0.2, 2.0 before issue 14's leave-one-out tuning)
+    heading_noise=4.0,
     acceleration_lowpass_time=3.0,
     acceleration_tolerance=1.0,
     acceleration_gate=4.0,
     gyroscope_bias=True,
+    gyroscope_input=True,  # the one-sample lag of the rate state on fast turns (issue 14)
+    magnetometer_offset=True,
+    offset_walk=0.002,
+    offset_settle_time=10.0,
 )
 
 FIRST_APPROACH_ACCELEROMETER_NOISE = 0.05  # deviation of each normalised accelerometer component
@@ -177,7 +181,7 @@ STATE_FIELDS = {
     "candidate_norm": (k.CANDIDATE_NORM, ()),
     "disturbed_duration": (k.DISTURBED_DURATION, ()),
     "magnetometer_offset": (k.MAGNETOMETER_OFFSET, (3,)),
-    "offset_field": (k.OFFSET_FIELD_STRENGTH, (2,)),
+    "offset_field": (k.OFFSET_FIELD_SQUARE, (2,)),
     "offset_covariance": (k.OFFSET_COVARIANCE, (5, 5)),
     "offset_started": (k.OFFSET_STARTED, ()),
     "offset_misfit": (k.OFFSET_MISFIT, ()),
@@ -207,7 +211,7 @@ class MarinsState:
     candidate_norm: np.ndarray  # (n,) uT
     disturbed_duration: np.ndarray  # (n,) s the field has differed from the reference, steadily
     magnetometer_offset: np.ndarray  # (n, 3) uT, hard iron b (m = field + b)
-    offset_field: np.ndarray  # (n, 2) uT, the offset filter's [F, h]: |m - b| = F, (m - b) . up_S = h
+    offset_field: np.ndarray  # (n, 2) the offset filter's [k = F^2 - |b|^2 (uT^2), h (uT)]: |m - b| = F, (m - b) . up_S = h
     offset_covariance: np.ndarray  # (n, 5, 5) of [b, F, h]
     offset_started: np.ndarray  # (n,) 1.0 once the offset filter has seen a field
     offset_misfit: np.ndarray  # (n,) 1.0 while the field does not fit the offset filter (b walks fast)
