@@ -250,13 +250,13 @@ def predict(s, c, dt, corrected, matrices):
                 predicted[i, j] += factor * transition[j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     if gyroscope_input:
-        rate_variance = 0.0
         for i in range(3):  # the input is not a state: its block stays sigma_g^2 I, uncorrelated
             for j in range(3, STATE_SIZE):
                 predicted[i, j] = 0.0
                 predicted[j, i] = 0.0
-    for j in range(3):
-        predicted[j, j] += rate_variance
+    else:  # (with the input, the rate process's variance only turns q within the interval, below)
+        for j in range(3):
+            predicted[j, j] += rate_variance
     if c[WALK]:
         # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T), with the
         # rate noise of the interval integrated, 1/4 Q_omega dt^2 / 3
