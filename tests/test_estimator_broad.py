@@ -40,8 +40,8 @@ def marins(trial):
 def test_marins_tracks_the_optical_truth_in_enu_with_magnetic_north(trial, marins):
     total, heading, inclination = errors_deg(marins.q, trial)
     moving = trial["movement"].astype(bool)
-    assert rmse(total, moving) < 4.0
-    assert rmse(inclination, moving) < 1.5
+    assert rmse(total, moving) < 3.0  # measured 2.33 (issue 14's defaults)
+    assert rmse(inclination, moving) < 0.5  # measured 0.18
     # at rest before the movement the estimate is steady and already right
     rest = ~moving & (np.arange(len(moving)) < np.argmax(moving))
     assert rmse(total, rest) < 4.0
@@ -74,7 +74,7 @@ def test_six_axis_mode_keeps_inclination_and_carries_heading_on_the_gyro(trial):
     result = estimate_recording("marins", part["time_s"], part["imu_gyr"], part["imu_acc"], None)
     total, heading, inclination = errors_deg(result.q, part)
     moving = part["movement"].astype(bool)
-    assert rmse(inclination, moving) < 2.0
+    assert rmse(inclination, moving) < 0.5  # measured 0.15
     # heading starts wherever the sensor's x axis points, and then only drifts slowly
     offset = heading[:10].mean()
     assert np.nanmax(np.abs(heading[moving] - offset)) < 10.0
