@@ -159,7 +159,7 @@ ABLATIONS = {
     "marins with Euler integration": dict(exact_integration=False),
     "marins with tau = 1 s, gyro as rate measurement": dict(rate_time_constant=1.0, gyroscope_input=False),
     "marins, gyro as rate measurement (paper)": dict(gyroscope_input=False),
-    "marins without magnetometer offset": dict(magnetometer_offset=False),
+    "marins with magnetometer offset": dict(magnetometer_offset=True),
 }
 
 

@@ -10,6 +10,10 @@ equations are the same with the components permuted).
 - the real-sensor options (``MarinsParams`` in marins.py documents each): gyroscope bias at rest,
   the field's dip and strength learnt and disturbances rejected, the accelerometer low-passed in
   the gyro's inertial frame, R in inclination/heading directions, the gap restart;
+- departures from the paper measured in issue 14: ``use_gyroscope_as_input`` (the gyro of each
+  sample turns q, instead of the paper's rate state measured by it, one sample late), and
+  ``update_magnetometer_offset`` (a hard-iron offset fixed in the sensor frame, learnt beside the
+  filter from |m - b| = F and (m - b) . up = h, removed from the field, kept over a restart);
 - ``first_approach_step``: the paper's first approach, 9 outputs (eqs. 16-19), a cost reference.
 
 State: one float64 row per filter, columns below; parameters: one float64 row of coefficients,

@@ -93,9 +93,7 @@ REAL_SENSOR_PARAMS = MarinsParams(
     acceleration_gate=4.0,
     gyroscope_bias=True,
     gyroscope_input=True,  # the one-sample lag of the rate state on fast turns (issue 14)
-    magnetometer_offset=True,
-    offset_walk=0.002,
-    offset_settle_time=10.0,
+    magnetometer_offset=False,  # leave-one-out picks it off on all 8 dev trials (tapping, vibration pay; #14)
 )
 
 FIRST_APPROACH_ACCELEROMETER_NOISE = 0.05  # deviation of each normalised accelerometer component

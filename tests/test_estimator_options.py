@@ -97,6 +97,7 @@ def test_gyroscope_input_removes_the_one_sample_lag_on_a_fast_rotation():
 # --- magnetometer_offset ----------------------------------------------------------------------------
 
 OFFSET = np.array([30.0, -20.0, 45.0])  # uT, an attached magnet (|b| 58 uT: more than the earth field)
+WITH_OFFSET = dataclasses.replace(REAL_SENSOR_PARAMS, magnetometer_offset=True)  # (off by default: see marins.py)
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,7 @@ def offset_run():
     """90 s of ordinary motion with OFFSET in the field, through a bank of one default filter."""
     time_s, q_true, rate, acc, field = turning_sensor(90.0, amplitude=1.0, seed=5)
     gyr, acc, mag = noisy(rate, 0.005, 6), noisy(acc, 0.05, 7), noisy(field + OFFSET, 0.3, 8)
-    bank = make_bank("marins", 1)
+    bank = make_bank("marins", 1, WITH_OFFSET)
     count = len(time_s)
     dt = np.diff(time_s, prepend=time_s[0])
     q, _, _ = bank.update(np.zeros(count, np.intp), gyr, acc, mag, dt, np.ones(count, bool))
@@ -121,8 +122,7 @@ def test_magnetometer_offset_is_recovered_after_a_minute_of_ordinary_motion(offs
 
 def test_with_the_offset_removed_the_heading_comes_right_and_without_it_is_lost_to_the_magnet(offset_run):
     r = offset_run
-    params = dataclasses.replace(REAL_SENSOR_PARAMS, magnetometer_offset=False)
-    q = estimate_recording("marins", r["time_s"], r["gyr"], r["acc"], r["mag"], params).q
+    q = estimate_recording("marins", r["time_s"], r["gyr"], r["acc"], r["mag"]).q  # the defaults: no offset filter
     last = r["time_s"] > 80.0
     error_with = np.sqrt(np.mean(angle_deg(r["q"], r["q_true"])[last] ** 2))
     error_without = np.sqrt(np.mean(angle_deg(q, r["q_true"])[last] ** 2))
@@ -154,7 +154,7 @@ def test_the_offset_survives_a_restart_and_the_heading_is_right_at_once(offset_r
 def test_a_sensor_without_offset_keeps_its_offset_near_zero():
     time_s, q_true, rate, acc, field = turning_sensor(60.0, amplitude=1.0, seed=9)
     gyr, acc, mag = noisy(rate, 0.005, 10), noisy(acc, 0.05, 11), noisy(field, 0.3, 12)
-    bank = make_bank("marins", 1)
+    bank = make_bank("marins", 1, WITH_OFFSET)
     count = len(time_s)
     bank.update(np.zeros(count, np.intp), gyr, acc, mag, np.full(count, 1 / RATE), np.ones(count, bool))
     assert np.linalg.norm(bank.get_state().applied_offset[0]) < 1.0
