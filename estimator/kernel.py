@@ -10,6 +10,10 @@ equations are the same with the components permuted).
 - the real-sensor options (``MarinsParams`` in marins.py documents each): gyroscope bias at rest,
   the field's dip and strength learnt and disturbances rejected, the accelerometer low-passed in
   the gyro's inertial frame, R in inclination/heading directions, the gap restart;
+- departures from the paper measured in issue 14: ``use_gyroscope_as_input`` (the gyro of each
+  sample turns q, instead of the paper's rate state measured by it, one sample late), and
+  ``update_magnetometer_offset`` (a hard-iron offset fixed in the sensor frame, learnt beside the
+  filter from |m - b| = F and (m - b) . up = h, removed from the field, kept over a restart);
 - ``first_approach_step``: the paper's first approach, 9 outputs (eqs. 16-19), a cost reference.
 
 State: one float64 row per filter, columns below; parameters: one float64 row of coefficients,
@@ -46,6 +50,8 @@ from margsuit.estimator.algebra import (
 STATE_SIZE = 7
 LARGE_DEVIATION = 10.0  # rad, measurement deviation of an unusable direction (no information)
 MAX_INTERVAL_S = 60.0  # s without a usable sample after which a filter starts afresh from its next one
+OFFSET_FIELD_DEVIATION = 100.0  # uT, P0 of the offset filter's F and h: unknown
+HEADING_RESET_VARIANCE = LARGE_DEVIATION**2  # rad^2, added to the heading when a new magnetometer offset is applied
 
 # --- state: the columns of a filter's row --------------------------------------------------------
 RATE = 0  # (3) rad/s, the state's angular rate
@@ -64,7 +70,15 @@ MAGNETIC_REFERENCE_AGE = 76  # s of undisturbed field averaged so far
 CANDIDATE_DIP = 77  # rad, a new field under test
 CANDIDATE_NORM = 78  # uT
 DISTURBED_DURATION = 79  # s the field has differed from the reference, steadily
-STATE_COLUMNS = 80
+MAGNETOMETER_OFFSET = 80  # (3) uT, hard iron b: an offset fixed in the sensor frame (m = field + b)
+OFFSET_FIELD_SQUARE = 83  # uT^2, k = F^2 - |b|^2 of the offset filter (F: |m - b| = F)
+OFFSET_FIELD_VERTICAL = 84  # uT, h of the offset filter: (m - b) . up_S = h = -F sin(dip)
+OFFSET_COVARIANCE = 85  # (25) 5 x 5 row-major, of [b, F, h]
+OFFSET_STARTED = 110  # flag: the offset filter has seen a field
+OFFSET_MISFIT = 111  # flag: the last field did not fit |m - b| = F, (m - b) . up_S = h within offset_tolerance
+APPLIED_OFFSET = 112  # (3) uT, the offset removed from the field: b once it has fit for offset_settle_time
+OFFSET_FIT_DURATION = 115  # s the field has fit the offset filter without a misfit
+STATE_COLUMNS = 116
 
 # --- coefficients: the columns of the parameter row (flags are 0.0 / 1.0) -------------------------
 FIRST_APPROACH = 0  # flag: the 9-output filter (eqs. 16-19) instead of H = I
@@ -110,7 +124,16 @@ BIAS_LIMIT = 39  # (rad/s)^2
 REST_TIME = 40  # s
 ACCELEROMETER_VARIANCE = 41  # first approach: R of each normalised accelerometer component
 MAGNETOMETER_VARIANCE = 42  # first approach: R of each normalised magnetometer component
-COEFFICIENTS = 43
+GYROSCOPE_INPUT = 43  # flag: the bias-corrected gyro drives the prediction (not a rate measurement)
+ESTIMATE_MAGNETOMETER_OFFSET = 44  # flag
+OFFSET_WALK_VARIANCE = 45  # uT^2/s, random walk of b
+FIELD_WALK_VARIANCE = 46  # uT^2/s, random walk of F and h
+OFFSET_NOISE_DENSITY = 47  # uT^2 s: R = density / dt of each pseudo-measurement
+INITIAL_OFFSET_VARIANCE = 48  # uT^2, P0 of b
+OFFSET_MISFIT_WALK_VARIANCE = 49  # uT^2/s, random walk of b while the field does not fit
+OFFSET_TOLERANCE = 50  # uT, a residual beyond it is a misfit
+OFFSET_SETTLE_TIME = 51  # s of fit before b is applied
+COEFFICIENTS = 52
 
 # scratch of a call (made once per call in update_rows, reused by every row; nothing in it
 # outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
@@ -182,6 +205,10 @@ def predict(s, c, dt, corrected, matrices):
     row (x) and matrices[PREDICTED] (P-); with the low-pass, the gyro's own q_I_S is integrated too."""
     decay = 1.0 - fading(dt, c[RATE_DECAY])  # Gauss-Markov rates: omega_k+1 = e^(-dt/tau) omega_k
     rate = (s[RATE], s[RATE + 1], s[RATE + 2])
+    gyroscope_input = c[GYROSCOPE_INPUT] != 0.0
+    if gyroscope_input:
+        decay = 1.0
+        rate = use_gyroscope_as_input(s, c, corrected)
     q = (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3])
     increment = increment_of((rate[0] * dt, rate[1] * dt, rate[2] * dt), c[EXACT_INTEGRATION])
     # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]]: dn+/domega = dt/2 n * [0, e_j],
@@ -226,8 +253,14 @@ def predict(s, c, dt, corrected, matrices):
             for j in range(STATE_SIZE):
                 predicted[i, j] += factor * transition[j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
-    for j in range(3):
-        predicted[j, j] += rate_variance
+    if gyroscope_input:
+        for i in range(3):  # the input is not a state: its block stays sigma_g^2 I, uncorrelated
+            for j in range(3, STATE_SIZE):
+                predicted[i, j] = 0.0
+                predicted[j, i] = 0.0
+    else:  # (with the input, the rate process's variance only turns q within the interval, below)
+        for j in range(3):
+            predicted[j, j] += rate_variance
     if c[WALK]:
         # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T), with the
         # rate noise of the interval integrated, 1/4 Q_omega dt^2 / 3
@@ -236,6 +269,22 @@ def predict(s, c, dt, corrected, matrices):
             for b in range(4):
                 predicted[3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
             predicted[3 + a, 3 + a] += walk
+
+
+@njit
+def use_gyroscope_as_input(s, c, corrected):
+    """Departure from the paper (option gyroscope_input): the bias-corrected gyro of this sample is
+    the process input over its interval, omega = gyro - bias, instead of a measurement of the
+    Gauss-Markov rate predicted from the previous sample (which lags by one sample). Its noise
+    enters q through F: P_omega = sigma_g^2 I, uncorrelated with q, so that the F P F^T of predict
+    adds dn+/domega sigma_g^2 dn+/domega^T. Returns the rate that turns q."""
+    for i in range(3):
+        s[RATE + i] = corrected[i]
+        for j in range(STATE_SIZE):
+            s[COVARIANCE + STATE_SIZE * i + j] = 0.0
+            s[COVARIANCE + STATE_SIZE * j + i] = 0.0
+        s[COVARIANCE + STATE_SIZE * i + i] = c[GYROSCOPE_VARIANCE]
+    return (corrected[0], corrected[1], corrected[2])
 
 
 @njit
@@ -493,6 +542,117 @@ def track(s, c, gyr, acc, mag, dt, mag_usable, measured, innovation, matrices, b
 
 
 @njit
+def start_magnetometer_offset(s, c, mag, up):
+    """The offset filter's first field, with the b it has (0 for a new filter): k = |m - b|^2 - |b|^2,
+    h = (m - b) . up_S; P0 = initial_offset_deviation^2 for b, OFFSET_FIELD_DEVIATION for F (as
+    k: 2 F dF) and h: unknown, so that at rest the data move k and h, not b."""
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    field = (mag[0] - offset[0], mag[1] - offset[1], mag[2] - offset[2])
+    s[OFFSET_FIELD_SQUARE] = dot3(field, field) - dot3(offset, offset)
+    s[OFFSET_FIELD_VERTICAL] = dot3(field, up)
+    for i in range(25):
+        s[OFFSET_COVARIANCE + i] = 0.0
+    for i in range(3):
+        s[OFFSET_COVARIANCE + 6 * i] = c[INITIAL_OFFSET_VARIANCE]
+    s[OFFSET_COVARIANCE + 18] = (2.0 * math.sqrt(dot3(field, field)) * OFFSET_FIELD_DEVIATION) ** 2
+    s[OFFSET_COVARIANCE + 24] = OFFSET_FIELD_DEVIATION**2
+    s[OFFSET_STARTED] = 1.0
+    s[OFFSET_MISFIT] = 0.0
+
+
+@njit
+def offset_row_dot(s, a, jacobian):
+    """(P H^T)_a of the offset filter's P."""
+    row = OFFSET_COVARIANCE + 5 * a
+    return s[row] * jacobian[0] + s[row + 1] * jacobian[1] + s[row + 2] * jacobian[2] + s[row + 3] * jacobian[3] + s[row + 4] * jacobian[4]
+
+
+@njit
+def offset_measurement(s, jacobian, residual, noise):
+    """One scalar linear measurement y = H theta of theta = [b, k, h], residual = y - H theta-,
+    jacobian = H: S = H P H^T + R, K = P H^T / S, theta += K residual, P -= K H P."""
+    ph = (offset_row_dot(s, 0, jacobian), offset_row_dot(s, 1, jacobian), offset_row_dot(s, 2, jacobian), offset_row_dot(s, 3, jacobian), offset_row_dot(s, 4, jacobian))
+    ph0, ph1, ph2, ph3, ph4 = ph
+    innovation_variance = jacobian[0] * ph0 + jacobian[1] * ph1 + jacobian[2] * ph2 + jacobian[3] * ph3 + jacobian[4] * ph4 + noise
+    scaled = residual / innovation_variance
+    for a in range(3):
+        s[MAGNETOMETER_OFFSET + a] += ph[a] * scaled
+    s[OFFSET_FIELD_SQUARE] += ph3 * scaled
+    s[OFFSET_FIELD_VERTICAL] += ph4 * scaled
+    for a in range(5):  # P -= P H^T H P / S, written symmetric
+        for b in range(a, 5):
+            value = s[OFFSET_COVARIANCE + 5 * a + b] - (ph[a] * ph[b]) / innovation_variance
+            s[OFFSET_COVARIANCE + 5 * a + b] = value
+            s[OFFSET_COVARIANCE + 5 * b + a] = value
+
+
+@njit
+def update_magnetometer_offset(s, c, mag, dt):
+    """Departure from the paper (option magnetometer_offset): the hard-iron offset b (uT, fixed in
+    the sensor frame: an attached magnet, a battery) of m = M(q)^T f_E + b, beside the filter. The
+    earth field's strength F and dip are fixed in the earth frame, so as the sensor turns
+    |m - b| = F and (m - b) . up_S = h (= -F sin dip) pin b down. Both are linear in
+    theta = [b, k = F^2 - |b|^2, h]: m . m = 2 m . b + k and m . up_S = up_S . b + h (the sphere
+    fit, and the dip), so a small linear Kalman filter of theta (random walks) converges from any
+    start; up_S = M(q)^T e_z from the filter's estimate (inclination: gravity and gyro only).
+    R = density / dt per measurement (the first scaled by (2 |m - b|)^2). While the field does not
+    fit within offset_tolerance, b walks fast (a new magnet); b is applied once it has fit for
+    offset_settle_time (a magnet passed by, fixed in the earth frame, must not count). Returns
+    whether the applied offset moved by more than offset_tolerance (the heading is then forgotten)."""
+    w, x, y, z = s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]
+    up = (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z)
+    if s[OFFSET_STARTED] == 0.0:
+        start_magnetometer_offset(s, c, mag, up)
+        return False
+    if not dt > 0.0:
+        return False
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    field = (mag[0] - offset[0], mag[1] - offset[1], mag[2] - offset[2])
+    strength = math.sqrt(dot3(field, field))
+    expected = math.sqrt(max(s[OFFSET_FIELD_SQUARE] + dot3(offset, offset), 0.0))  # F
+    misfit = abs(strength - expected) > c[OFFSET_TOLERANCE] or abs(dot3(field, up) - s[OFFSET_FIELD_VERTICAL]) > c[OFFSET_TOLERANCE]
+    s[OFFSET_MISFIT] = 1.0 if misfit else 0.0
+    # P += Q dt: random walks (k follows b, dk = -2 b . db, and F, dk = 2 F dF); while the field
+    # misfits, all of theta walks fast: a new magnet, or a field learnt with one
+    walk = c[OFFSET_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if misfit else 0.0)
+    field_walk = c[FIELD_WALK_VARIANCE] + (c[OFFSET_MISFIT_WALK_VARIANCE] if misfit else 0.0)
+    for a in range(3):
+        s[OFFSET_COVARIANCE + 6 * a] += walk * dt
+    s[OFFSET_COVARIANCE + 18] += 4.0 * (dot3(offset, offset) * walk + expected * expected * field_walk) * dt
+    s[OFFSET_COVARIANCE + 24] += field_walk * dt
+    noise = c[OFFSET_NOISE_DENSITY] / min(dt, 0.1)  # one sample after a long interval is one sample
+    # m . m = 2 m . b + k, its noise 2 |m - b| that of m
+    offset_measurement(s, (2.0 * mag[0], 2.0 * mag[1], 2.0 * mag[2], 1.0, 0.0), dot3(mag, mag) - 2.0 * dot3(mag, offset) - s[OFFSET_FIELD_SQUARE], 4.0 * strength * strength * noise)
+    # m . up_S = up_S . b + h
+    offset = (s[MAGNETOMETER_OFFSET], s[MAGNETOMETER_OFFSET + 1], s[MAGNETOMETER_OFFSET + 2])
+    offset_measurement(s, (up[0], up[1], up[2], 0.0, 1.0), dot3(mag, up) - dot3(up, offset) - s[OFFSET_FIELD_VERTICAL], noise)
+    # b is applied once the field has fit it steadily, and the field reference (strength, dip)
+    # becomes the offset filter's, consistent with it
+    s[OFFSET_FIT_DURATION] = 0.0 if misfit else s[OFFSET_FIT_DURATION] + dt
+    jump = False
+    if s[OFFSET_FIT_DURATION] > c[OFFSET_SETTLE_TIME]:
+        change = 0.0
+        for a in range(3):
+            change += (s[MAGNETOMETER_OFFSET + a] - s[APPLIED_OFFSET + a]) ** 2
+            s[APPLIED_OFFSET + a] = s[MAGNETOMETER_OFFSET + a]
+        jump = change > c[OFFSET_TOLERANCE] ** 2
+        if c[ESTIMATE_MAGNETIC_REFERENCE] and expected > 0.0:
+            s[MAGNETIC_NORM] = expected
+            s[MAGNETIC_DIP] = math.asin(min(max(-s[OFFSET_FIELD_VERTICAL] / expected, -1.0), 1.0))
+    return jump
+
+
+@njit
+def forget_heading(s):
+    """P_q += 1/4 HEADING_RESET_VARIANCE (e_z q)(e_z q)^T: the heading becomes uncertain (the next fits
+    set it), the inclination is kept."""
+    heading_direction = multiply((0.0, 0.0, 0.0, 1.0), (s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
+    for a in range(4):
+        for b in range(4):
+            s[COVARIANCE + STATE_SIZE * (3 + a) + 3 + b] += 0.25 * HEADING_RESET_VARIANCE * (heading_direction[a] * heading_direction[b])
+
+
+@njit
 def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, matrices, matrix, first, residual):
     """The paper's first approach: the measurement [gyro, acc, mag] normalised, 9 outputs with
     the nonlinear h(x) = [omega, M(q)^T g_E, M(q)^T m_E] (eqs. 16-19)."""
@@ -592,6 +752,10 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
         mag_square = dot3(m, m)
         usable = math.isfinite(dot3(g, g)) and math.isfinite(acc_square) and acc_square > 1e-18
         mag_usable = mag_valid[j] and math.isfinite(mag_square) and mag_square > 1e-18
+        raw = m
+        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable:  # the field without the hard iron
+            m = (m[0] - s[APPLIED_OFFSET], m[1] - s[APPLIED_OFFSET + 1], m[2] - s[APPLIED_OFFSET + 2])
+            mag_usable = dot3(m, m) > 1e-18
         if interval > MAX_INTERVAL_S:
             # after a minute without a sample the prediction means nothing (and beyond ~1e7 s its
             # covariance overflows): start afresh from this sample, keeping what was learnt
@@ -617,6 +781,8 @@ def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out,
                 first_approach_step(s, c, g, a, m, interval, mag_usable, matrices, matrix, first, residual)
             else:
                 track(s, c, g, a, m, interval, mag_usable, measured, innovation, matrices, body, earth, weights, fitted, matrix, inertial_matrix, fit_work)
+        if c[ESTIMATE_MAGNETOMETER_OFFSET] and mag_usable and update_magnetometer_offset(s, c, raw, interval):
+            forget_heading(s)  # a new offset: the heading may have been built on the old one
         for k in range(4):
             q_out[j, k] = s[QUATERNION + k]
         for k in range(3):
