@@ -133,6 +133,17 @@ def test_record_with_no_recorder_says_nothing_is_recorded(browser, live):
         page.close()
 
 
+def test_a_replay_without_a_recorder_offers_no_record_button_and_says_how_to_record_it(browser):
+    with two_sessions() as (viewer_session, _), Viewer(viewer_session, ["suit0"], port=0, source_label="replay:take.mcap",
+                                                     recorder=False, shadows=False) as viewer:
+        page = open_viewer_page(browser, viewer, wait_for_scene=False, height=700)
+        try:
+            page.get_by_text("nothing records this replay").wait_for(timeout=10_000)
+            assert page.get_by_role("button", name="Start recording", exact=True).count() == 0
+        finally:
+            page.close()
+
+
 def test_an_avatar_that_walks_4_m_stays_on_the_floor(browser):
     """The simulated wearer walks ~3.5-4 m out along +x and back; the floor goes with him."""
     with two_sessions() as (viewer_session, test_session):

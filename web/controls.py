@@ -39,6 +39,10 @@ SLIDER_STEP_S = 0.1
 Send = Callable[..., messages.Command]  # send(key, action, args=None, request_id="")
 
 
+NO_RECORDER = ("nothing records this replay; to record it again, run "
+               "`margsuit run --source replay:FILE.mcap --record OUT.mcap`")
+
+
 class Controls:
     """The panel's folders and what their buttons do."""
 
@@ -52,9 +56,11 @@ class Controls:
         countdown_s: float,
         stop: threading.Event,
         notice: str = "",
+        recorder: bool = True,
     ) -> None:
         self.server = server
         self.notice = notice
+        self.recorder = recorder  # False: nothing records on this bus (margsuit replay), Record is not offered
         self.state = state
         self._send = send
         self.suit_names = list(suits)
@@ -92,9 +98,9 @@ class Controls:
         self.heading_button.on_click(lambda event: self.heading_reset())
 
         with gui.add_folder("Record"):
-            self.record_path = gui.add_text("File", initial_value="session.mcap")
-            self.record_button = gui.add_button("Start recording")
-            self.record_text = gui.add_markdown(panel.record_markdown(None))
+            self.record_path = gui.add_text("File", initial_value="session.mcap", visible=self.recorder)
+            self.record_button = gui.add_button("Start recording", visible=self.recorder)
+            self.record_text = gui.add_markdown(panel.record_markdown(None) if self.recorder else NO_RECORDER)
         self.record_button.on_click(lambda event: self.toggle_record())
 
         self.replay_folder = gui.add_folder("Replay", visible=False)
@@ -254,6 +260,8 @@ class Controls:
         self.record_text.content = self._record_markdown(record, now)
 
     def _record_markdown(self, record: messages.RecordState | None, now: float) -> str:
+        if not self.recorder:
+            return NO_RECORDER
         """The recorder's state, or what the viewer knows better: a local error, a command on its way
         or one no recorder answered (``margsuit replay`` has none)."""
         state = self.state

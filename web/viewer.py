@@ -59,6 +59,7 @@ class Viewer:
         plot_window_s: float = 10.0,  # s of history in the plots
         shadows: bool = True,  # avatars cast shadows on the floor (costly with software WebGL)
         notice: str = "",  # a warning shown at the top of the panel (e.g. served beyond loopback with --insecure)
+        recorder: bool = True,  # a recorder runs on this bus (not in `margsuit replay`): Record is offered
     ) -> None:
         if not suits:
             raise UserError("the viewer needs at least one suit")
@@ -75,6 +76,7 @@ class Viewer:
         self.plot_window_s = plot_window_s
         self.shadows = shadows
         self.notice = notice
+        self.recorder = recorder
         self.state = BusState(self.suit_names)
         self.server: viser.ViserServer | None = None
         self.scene: Scene | None = None
@@ -127,7 +129,7 @@ class Viewer:
             self.scene = Scene(self.server, self.suit_names, self.body_height, self.shadows)
             self.scene.build()
             self.controls = Controls(self.server, self.state, self.send, self.suit_names, self.source_label, self.countdown_s,
-                                     self._stop, notice=self.notice)
+                                     self._stop, notice=self.notice, recorder=self.recorder)
             self.controls.build(on_suit=self._on_suit, on_axes=self.scene.show_axes,
                                 on_frame=lambda: self.scene.frame_camera(initial=True, clients=True))
             self.plots = Plots(self.server, self.session, self._decode, self.plot_window_s)

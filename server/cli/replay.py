@@ -97,7 +97,8 @@ def main(args: argparse.Namespace) -> int:
                     from margsuit.web.viewer import Viewer
 
                     suits = suits_of(path)
-                    with Viewer(session, suits, args.host, args.port, f"replay:{os.path.basename(path)}", notice=notice) as viewer:
+                    with Viewer(session, suits, args.host, args.port, f"replay:{os.path.basename(path)}", notice=notice,
+                                recorder=False) as viewer:
                         log.info("viewer on %s", viewer.url)
                         run_until_stopped(replayer, stop)
             except KeyboardInterrupt:
