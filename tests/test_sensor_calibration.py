@@ -8,8 +8,7 @@ import time
 
 import numpy as np
 import pytest
-
-from margsuit.errors import UserError
+from conftest_browser import wait_until
 from margsuit.estimator import make_bank
 from margsuit.server.acquisition.sensor_calibration import (
     CalibrationAnnouncer,
@@ -22,6 +21,8 @@ from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 from margsuit.server.pipeline.worker import Worker
 from margsuit.server.transport import bus, messages
 from margsuit.skeleton.segments import SEGMENTS
+
+from margsuit.errors import UserError
 
 
 def calibration_of_truth(seed: int = 0, noise: bool = True) -> SensorCalibration:
@@ -96,16 +97,6 @@ def test_apply_is_vectorised_and_undoes_the_simulated_errors():
     assert apply_sensor_calibration(calibration, 2, gyr, acc, None)[2] is None
     nan_rows = apply_sensor_calibration(calibration, 2, np.full((2, 3), np.nan), acc[:2], mag[:2])
     assert np.isnan(nan_rows[0]).all() and np.isfinite(nan_rows[1]).all()
-
-
-def wait_until(condition, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_a_late_joiner_gets_the_calibration_in_force_from_the_source(endpoint):

@@ -20,6 +20,8 @@ import sys
 import threading
 import time
 
+from margsuit.server.pipeline.config import check_writable
+
 from margsuit.errors import UserError
 
 log = logging.getLogger("margsuit.calibrate")
@@ -49,25 +51,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8080, help="page http port (default 8080)")
 
 
-def _check_output(path: str) -> None:
-    if os.path.isdir(path):
-        raise UserError(f"cannot write {path}: it is a folder; give a file name")
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        raise UserError(f"cannot write {path}: folder {directory} does not exist")
-    if not os.access(directory, os.W_OK):
-        raise UserError(f"cannot write {path}: folder {directory} is not writable")
-
-
 def main(args: argparse.Namespace) -> int:
     from margsuit.server.acquisition.calibration_procedure import ProcedureParams
-    from margsuit.server.acquisition.service import default_mapping, parse_mapping, parse_source_spec
+    from margsuit.server.acquisition.service import (
+        default_mapping,
+        parse_mapping,
+        parse_source_spec,
+    )
 
     spec = parse_source_spec(args.source)
     if spec.kind == "replay":
         raise UserError("calibrate-sensors needs live sensors: --source sim:raw, sim or serial:PORT")
     mapping = parse_mapping(args.mapping) if args.mapping else default_mapping()
-    _check_output(args.output)
+    check_writable(args.output, "write")
     if spec.kind == "serial":
         from margsuit.server.acquisition.serial_source import check_port
 
@@ -98,7 +94,9 @@ class Calibrate:
     """One run of the command: source thread, procedure, terminal, page."""
 
     def __init__(self, args, spec, mapping: dict[int, str], params) -> None:
-        from margsuit.server.acquisition.calibration_procedure import CalibrationProcedure
+        from margsuit.server.acquisition.calibration_procedure import (
+            CalibrationProcedure,
+        )
 
         self.args, self.spec, self.mapping = args, spec, mapping
         self.suit = "suit0"
@@ -209,7 +207,6 @@ class Calibrate:
 
     def _drain(self) -> None:
         import numpy as np
-
         from margsuit.server.transport import messages
 
         rows: dict[int, list] = {}

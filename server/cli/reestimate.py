@@ -7,7 +7,7 @@ import os
 import sys
 
 from margsuit.estimator import FILTER_NAMES
-from margsuit.server.recording.repair import remove_partial
+from margsuit.server.recording.repair import remove_partial, same_file
 
 from margsuit.errors import UserError
 
@@ -32,22 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _same_file(a: str, b: str) -> bool:
-    if os.path.realpath(a) == os.path.realpath(b):
-        return True
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return False
-
-
 def check_paths(source: str, output: str, calibration: str | None, sensor_calibration: str | None = None) -> None:
     """UserError for a missing or folder input, an output that is the input or cannot be made."""
     if not os.path.exists(source):
         raise UserError(f"recording {source} does not exist")
     if os.path.isdir(source):
         raise UserError(f"{source} is a folder, not a recording")
-    if _same_file(source, output):
+    if same_file(source, output):
         raise UserError(f"-o {output} is the input: give another file (the recording is kept as it is)")
     if os.path.isdir(output):
         raise UserError(f"-o {output} is a folder: give the name of the re-estimated file")

@@ -133,7 +133,7 @@ def validate(config: RunConfig) -> None:
     if config.filter_name not in FILTER_NAMES:
         raise UserError(f"unknown filter {config.filter_name!r}: choose one of {', '.join(FILTER_NAMES)}")
     if config.record:
-        _check_writable(config.record)
+        check_writable(config.record)
         if spec.kind == "replay" and os.path.exists(config.record) and os.path.samefile(config.record, spec.path):
             raise UserError(f"--record {config.record} is the recording being replayed: it would be overwritten; record to another file")
     if not 0.5 < config.height_m < 2.8:
@@ -141,7 +141,7 @@ def validate(config: RunConfig) -> None:
     if config.body:
         _check_readable(config.body)
     if config.calibration:
-        _check_writable(config.calibration, "save the calibration to")
+        check_writable(config.calibration, "save the calibration to")
 
     load_body_and_calibration(config.body, config.height_m, config.calibration)  # fail now, not in a child
     bus.check_endpoint(config.listen)
@@ -192,7 +192,8 @@ def _check_readable(path: str) -> None:
         raise UserError(f"cannot read {path}: {error.strerror}") from None
 
 
-def _check_writable(path: str, what: str = "record to") -> None:
+def check_writable(path: str, what: str = "record to") -> None:
+    """UserError unless ``path`` can be made as a file: not a folder, in a folder that exists and is writable."""
     if os.path.isdir(path):
         raise UserError(f"cannot {what} {path}: it is a folder; give a file name")
     directory = os.path.dirname(os.path.abspath(path))

@@ -31,7 +31,8 @@ class RepairReport:
     damaged_bytes: int = 0
 
 
-def _same_file(path: str, output: str) -> bool:
+def same_file(path: str, output: str) -> bool:
+    """Whether two paths name one file (a link, a hard link, or the same path spelt otherwise)."""
     if os.path.realpath(path) == os.path.realpath(output):
         return True
     try:
@@ -53,7 +54,7 @@ def repair(path: str, output: str, recording: McapFile | None = None) -> RepairR
     """Copy the readable part of ``path`` (or of ``recording``, opened on it) into a finished MCAP
     file ``output``, damaged chunks left out; UserError when ``output`` cannot be written, and
     no partial ``output`` is left."""
-    if _same_file(path, output):
+    if same_file(path, output):
         raise UserError("repair needs an output file different from its input")
     with recording if recording is not None else open_recording(path) as recording:
         contents = recording.contents
