@@ -208,10 +208,14 @@ def predict(s, c, dt, corrected, matrices):
         q_inertial = normalize(multiply(q_inertial, gyro_increment))
         for a in range(4):
             s[GYROSCOPE_ORIENTATION + a] = q_inertial[a]
-    # P- = F P F^T + Q (the loops sized STATE_SIZE, a constant: unrolled by the compiler)
+    # P- = F P F^T + Q. F's zero blocks (rate rows beyond the diagonal) are skipped: a term
+    # 0 * P[p, j] (+-0) added to a sum started at +0.0 changes no bit of it (a finite P)
     product = matrices[PRODUCT]
     predicted = matrices[PREDICTED]
-    for i in range(STATE_SIZE):
+    for i in range(3):
+        for j in range(STATE_SIZE):
+            product[i, j] = 0.0 + decay * s[COVARIANCE + STATE_SIZE * i + j]
+    for i in range(3, STATE_SIZE):
         for j in range(STATE_SIZE):
             product[i, j] = 0.0
         for p in range(STATE_SIZE):
@@ -219,11 +223,13 @@ def predict(s, c, dt, corrected, matrices):
             for j in range(STATE_SIZE):
                 product[i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
     for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
+        for j in range(3):
+            predicted[i, j] = 0.0 + product[i, j] * decay
+        for j in range(3, STATE_SIZE):
             predicted[i, j] = 0.0
         for p in range(STATE_SIZE):
             factor = product[i, p]
-            for j in range(STATE_SIZE):
+            for j in range(3, STATE_SIZE):
                 predicted[i, j] += factor * transition[j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     for j in range(3):
@@ -404,21 +410,21 @@ def update(s, measured, innovation, matrices):
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
         s[QUATERNION + a] = q[a]
-    # P = P- - Y^T Y, symmetrised
+    # P = P- - Y^T Y, symmetrised. Y^T Y is symmetric bit for bit (the same products summed in
+    # the same order), so only its upper triangle is formed, and P[i, j] = P[j, i] is one sum
     for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
+        for j in range(i, STATE_SIZE):
             product[i, j] = 0.0
     for p in range(STATE_SIZE):
         for i in range(STATE_SIZE):
             factor = whitened[p, i]
-            for j in range(STATE_SIZE):
+            for j in range(i, STATE_SIZE):
                 product[i, j] += factor * whitened[p, j]
     for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            updated[i, j] = predicted[i, j] - product[i, j]
-    for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            s[COVARIANCE + STATE_SIZE * i + j] = (updated[i, j] + updated[j, i]) * 0.5
+        for j in range(i, STATE_SIZE):
+            symmetric = ((predicted[i, j] - product[i, j]) + (predicted[j, i] - product[i, j])) * 0.5
+            s[COVARIANCE + STATE_SIZE * i + j] = symmetric
+            s[COVARIANCE + STATE_SIZE * j + i] = symmetric
 
 
 @njit
@@ -558,27 +564,68 @@ def check_indices(idx, n):
     return -1
 
 
+# the scratch of a bank (update_rows carves it into the arrays below once per call; nothing in it
+# outlives a step, and F's zero blocks are never written): name -> (offset, shape)
+SCRATCH_LAYOUT = {}
+SCRATCH_SIZE = 0
+for _name, _shape in (
+    ("matrices", (6, STATE_SIZE, STATE_SIZE)),
+    ("first", (5, 9, 9)),
+    ("fit_work", quaternion_fit.WORKSPACE_SHAPE),
+    ("measured", (STATE_SIZE,)),  # z = [gyro - bias, fitted quaternion]
+    ("innovation", (STATE_SIZE,)),  # z - x-, then y = L^-1 (z - x-)
+    ("residual", (9,)),  # the first approach's z - h(x-)
+    ("body", (2, 3)),  # [up, field direction] in the sensor frame
+    ("earth", (2, 3)),  # [up, field direction] in the earth frame
+    ("weights", (2,)),  # of the fit: [gravity, field]
+    ("fitted", (4,)),  # the fitted quaternion
+    ("matrix", (3, 3)),  # M(q-)
+    ("inertial_matrix", (3, 3)),  # M(q_I_S)
+):
+    SCRATCH_LAYOUT[_name] = (SCRATCH_SIZE, _shape)
+    SCRATCH_SIZE += int(np.prod(_shape))
+del _name, _shape
+MATRICES, FIRST, FIT_WORK, MEASURED, INNOVATION, RESIDUAL, BODY, EARTH, WEIGHTS, FITTED, MATRIX, INERTIAL_MATRIX = (offset for offset, _ in SCRATCH_LAYOUT.values())
+WORKSPACE_ROWS, WORKSPACE_COLUMNS = quaternion_fit.WORKSPACE_SHAPE
+
+
+def new_scratch():
+    """The scratch of one bank: zeros (F's zero blocks stay so)."""
+    return np.zeros(SCRATCH_SIZE)
+
+
 @njit
-def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out):
+def check_shapes(count, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
+    """Whether every array has the shape of a call of ``count`` rows (the compiled loop reads
+    and writes without bounds checks)."""
+    rows3 = gyr.shape == (count, 3) and acc.shape == (count, 3) and mag.shape == (count, 3) and rate_out.shape == (count, 3)
+    return rows3 and dt.shape[0] == count and mag_valid.shape[0] == count and q_out.shape == (count, 4) and trace_out.shape[0] == count and scratch.shape[0] == SCRATCH_SIZE
+
+
+@njit
+def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
     """Row j is one sample of filter idx[j], in order (an index may repeat: a later row sees the
     state its earlier rows left). Writes q_E_S, rate and the covariance trace of each row (NaN
-    for a sample without a finite gyro and a finite non-zero accelerometer). Returns the
-    position of an index outside the bank (nothing done then), or -1."""
+    for a sample without a finite gyro and a finite non-zero accelerometer); ``scratch``: the
+    bank's (new_scratch). Returns the position of an index outside the bank, or -2 for an array
+    of the wrong shape (nothing done then), or -1."""
+    if not check_shapes(idx.shape[0], gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch) or state.shape[1] != STATE_COLUMNS or initialised.shape[0] != state.shape[0] or c.shape[0] != COEFFICIENTS:
+        return -2
     bad = check_indices(idx, state.shape[0])
     if bad >= 0:
         return bad
-    matrices = np.zeros((6, STATE_SIZE, STATE_SIZE))
-    first = np.zeros((5, 9, 9))
-    fit_work = quaternion_fit.fit_workspace()
-    measured = np.empty(STATE_SIZE)  # z = [gyro - bias, fitted quaternion]
-    innovation = np.empty(STATE_SIZE)  # z - x-, then y = L^-1 (z - x-)
-    residual = np.empty(9)  # the first approach's z - h(x-)
-    body = np.empty((2, 3))  # [up, field direction] in the sensor frame
-    earth = np.zeros((2, 3))  # [up, field direction] in the earth frame
-    weights = np.empty(2)  # of the fit: [gravity, field]
-    fitted = np.empty(4)  # the fitted quaternion
-    matrix = np.empty((3, 3))  # M(q-)
-    inertial_matrix = np.empty((3, 3))  # M(q_I_S)
+    matrices = scratch[MATRICES : MATRICES + 6 * STATE_SIZE * STATE_SIZE].reshape((6, STATE_SIZE, STATE_SIZE))
+    first = scratch[FIRST : FIRST + 5 * 81].reshape((5, 9, 9))
+    fit_work = scratch[FIT_WORK : FIT_WORK + WORKSPACE_ROWS * WORKSPACE_COLUMNS].reshape((WORKSPACE_ROWS, WORKSPACE_COLUMNS))
+    measured = scratch[MEASURED : MEASURED + STATE_SIZE]
+    innovation = scratch[INNOVATION : INNOVATION + STATE_SIZE]
+    residual = scratch[RESIDUAL : RESIDUAL + 9]
+    body = scratch[BODY : BODY + 6].reshape((2, 3))
+    earth = scratch[EARTH : EARTH + 6].reshape((2, 3))
+    weights = scratch[WEIGHTS : WEIGHTS + 2]
+    fitted = scratch[FITTED : FITTED + 4]
+    matrix = scratch[MATRIX : MATRIX + 9].reshape((3, 3))
+    inertial_matrix = scratch[INERTIAL_MATRIX : INERTIAL_MATRIX + 9].reshape((3, 3))
     for j in range(idx.shape[0]):
         i = idx[j]
         s = state[i]

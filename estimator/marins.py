@@ -9,8 +9,10 @@ paper's first approach (9 outputs, eqs. 16-19), kept as a cost reference.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from margsuit.estimator import kernel as k
@@ -218,20 +220,30 @@ def empty_rows(n: int, params: MarinsParams) -> np.ndarray:
 
 
 def _rows3(values, count: int) -> np.ndarray:
-    """(count, 3) float64 C-contiguous: the array itself when it already is one."""
-    if type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (count, 3) and values.flags.c_contiguous:
-        return values
-    return np.ascontiguousarray(np.asarray(values, dtype=np.float64).reshape(count, 3))
+    """(count, 3) float64 C-contiguous and writable (the kernel's type)."""
+    return np.require(np.asarray(values, dtype=np.float64).reshape(count, 3), requirements=("C", "W"))
 
 
 def _column(values, count: int, dtype) -> np.ndarray:
-    """(count,) C-contiguous of dtype; a scalar or length-1 value is repeated."""
-    if type(values) is np.ndarray and values.dtype == dtype and values.shape == (count,) and values.flags.c_contiguous:
-        return values
+    """(count,) C-contiguous and writable of dtype; a scalar or length-1 value is repeated."""
     values = np.asarray(values, dtype=dtype)
     if values.shape != (count,):
         values = np.broadcast_to(values.reshape(-1) if values.size == 1 else values, (count,))
-    return np.ascontiguousarray(values)
+    return np.require(values, requirements=("C", "W"))
+
+
+# the one type of each argument of kernel.update_rows: state, initialised, coefficients, idx, gyr,
+# acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch
+_ROWS, _FLAGS, _VECTOR = numba.types.float64[:, ::1], numba.types.boolean[::1], numba.types.float64[::1]
+UPDATE_ROWS_TYPES = (_ROWS, _FLAGS, _VECTOR, numba.types.intp[::1], _ROWS, _ROWS, _ROWS, _VECTOR, _FLAGS, _ROWS, _ROWS, _VECTOR, _VECTOR)
+
+
+@functools.cache
+def typed_update_rows():
+    """kernel.update_rows compiled (or loaded from numba's cache) for UPDATE_ROWS_TYPES only: a
+    call with other types raises TypeError instead of compiling a new version, so the wrapper
+    needs no type checks of its own on the fast path (about 1 us a call)."""
+    return numba.njit([UPDATE_ROWS_TYPES], cache=True, error_model="numpy")(k.update_rows.py_func)
 
 
 class MarinsBank:
@@ -246,7 +258,9 @@ class MarinsBank:
         self._coefficients = coefficients(params, self.first_approach)
         self._rows = empty_rows(n, params)
         self._initialised = np.zeros(n, dtype=bool)
-        self._no_field: np.ndarray | None = None  # NaN rows for calls without a magnetometer
+        self._scratch = k.new_scratch()  # the kernel's workspace, made once
+        self._no_field = np.full((0, 3), np.nan)  # NaN rows for calls without a magnetometer
+        self._update_rows = typed_update_rows()
 
     @property
     def state(self) -> MarinsState:
@@ -261,29 +275,32 @@ class MarinsBank:
         left), so many ticks of a suit can be one call. Returns q_E_S (k, 4), the bias-corrected
         rate (k, 3) rad/s and the covariance trace (k,), NaN for a row without a finite gyro and
         a finite non-zero accelerometer (its interval counts toward that filter's next sample)."""
-        if not (type(idx) is np.ndarray and idx.dtype == np.intp and idx.ndim == 1 and idx.flags.c_contiguous):
-            idx = np.ascontiguousarray(np.asarray(idx, dtype=np.intp).reshape(-1))
-        count = idx.shape[0]
-        q = np.empty((count, 4))
-        rate = np.empty((count, 3))
-        trace = np.empty(count)
+        if type(idx) is not np.ndarray or idx.ndim != 1:
+            idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+        count = len(idx)
+        q, rate, trace = np.empty((count, 4)), np.empty((count, 3)), np.empty(count)
         self._update_into(idx, gyr, acc, mag, dt, mag_valid, q, rate, trace)
         return q, rate, trace
 
     def _update_into(self, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace) -> None:
-        """``update`` writing into q (k, 4), rate (k, 3), trace (k,) (C-contiguous float64)."""
-        count = idx.shape[0]
-        gyr = _rows3(gyr, count)
-        acc = _rows3(acc, count)
+        """``update`` writing into q (k, 4), rate (k, 3), trace (k,) (C-contiguous float64).
+
+        Arrays of the kernel's types go straight in (it checks their shapes); anything else is
+        converted once the typed call has refused it."""
         if mag is None:
-            if self._no_field is None or self._no_field.shape[0] < count:
-                self._no_field = np.full((count, 3), np.nan)
-            mag = self._no_field[:count]
-        else:
-            mag = _rows3(mag, count)
-        dt = _column(dt, count, np.float64)
-        mag_valid = _column(mag_valid, count, np.bool_)
-        bad = k.update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace)
+            mag = self._no_field
+            if mag.shape[0] != len(idx):
+                mag = self._no_field = np.full((len(idx), 3), np.nan)
+        try:
+            bad = self._update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace, self._scratch)
+        except TypeError:  # lists, scalars, other dtypes or layouts, read-only arrays
+            idx = np.require(np.asarray(idx, dtype=np.intp).reshape(-1), requirements=("C", "W"))
+            count = idx.shape[0]
+            gyr, acc, mag = _rows3(gyr, count), _rows3(acc, count), _rows3(mag, count)
+            dt, mag_valid = _column(dt, count, np.float64), _column(mag_valid, count, np.bool_)
+            bad = self._update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace, self._scratch)
+        if bad == -2:
+            raise ValueError(f"arrays of {len(idx)} rows expected: gyr, acc, mag (k, 3), dt and mag_valid (k,)")
         if bad >= 0:
             raise ValueError(f"filter index {int(idx[bad])} outside this bank of {self.n} filters")
 

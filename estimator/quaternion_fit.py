@@ -22,11 +22,15 @@ GAUSS_NEWTON_PRIOR = 1e-6  # mu: weight of |q - start|^2, keeps heading where it
 
 
 
+# scratch of one fit: J in rows 0-5 with eps beside it in column 4 (eq. 20-22), J^T W J in rows
+# 6-9 with J^T W eps beside it, a basis quaternion's J in rows 10-12
+WORKSPACE_SHAPE = (16, 5)
+
+
 @njit
 def fit_workspace():
-    """Scratch of one fit (16, 5): J in rows 0-5 with eps beside it in column 4 (eq. 20-22),
-    J^T W J in rows 6-9 with J^T W eps beside it, a basis quaternion's J in rows 10-12."""
-    return np.empty((16, 5))
+    """Scratch of one fit, WORKSPACE_SHAPE."""
+    return np.empty(WORKSPACE_SHAPE)
 
 
 @njit
