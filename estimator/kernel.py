@@ -117,6 +117,7 @@ COEFFICIENTS = 43
 # Y = L^-1 P-, P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
 # (9 x 7), H P- H^T + R, K^T (9 x 7), a rotation Jacobian (3 x 4).
 TRANSITION, PRODUCT, PREDICTED, NOISY, WHITENED, UPDATED = range(6)
+LOWER = NOISY  # S = P- + R is factored in place into L
 
 
 @njit
@@ -186,17 +187,16 @@ def predict(s, c, dt, corrected, matrices):
     increment = increment_of((rate[0] * dt, rate[1] * dt, rate[2] * dt), c[EXACT_INTEGRATION])
     # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]]: dn+/domega = dt/2 n * [0, e_j],
     # dn+/dn = R(increment) (column b: e_b * increment)
-    transition = matrices[TRANSITION]
     half_dt_q = (0.5 * dt * q[0], 0.5 * dt * q[1], 0.5 * dt * q[2], 0.5 * dt * q[3])
     for j in range(3):
-        transition[j, j] = decay
+        matrices[TRANSITION, j, j] = decay
         column = multiply(half_dt_q, (0.0, 1.0 if j == 0 else 0.0, 1.0 if j == 1 else 0.0, 1.0 if j == 2 else 0.0))
         for a in range(4):
-            transition[3 + a, j] = column[a]
+            matrices[TRANSITION, 3 + a, j] = column[a]
     for b in range(4):
         column = multiply((1.0 if b == 0 else 0.0, 1.0 if b == 1 else 0.0, 1.0 if b == 2 else 0.0, 1.0 if b == 3 else 0.0), increment)
         for a in range(4):
-            transition[3 + a, 3 + b] = column[a]
+            matrices[TRANSITION, 3 + a, 3 + b] = column[a]
     q_predicted = normalize(multiply(q, increment))  # n+ = n * increment, normalised (eq. 15)
     for j in range(3):
         s[RATE + j] = decay * rate[j]
@@ -210,38 +210,36 @@ def predict(s, c, dt, corrected, matrices):
             s[GYROSCOPE_ORIENTATION + a] = q_inertial[a]
     # P- = F P F^T + Q. F's zero blocks (rate rows beyond the diagonal) are skipped: a term
     # 0 * P[p, j] (+-0) added to a sum started at +0.0 changes no bit of it (a finite P)
-    product = matrices[PRODUCT]
-    predicted = matrices[PREDICTED]
     for i in range(3):
         for j in range(STATE_SIZE):
-            product[i, j] = 0.0 + decay * s[COVARIANCE + STATE_SIZE * i + j]
+            matrices[PRODUCT, i, j] = 0.0 + decay * s[COVARIANCE + STATE_SIZE * i + j]
     for i in range(3, STATE_SIZE):
         for j in range(STATE_SIZE):
-            product[i, j] = 0.0
+            matrices[PRODUCT, i, j] = 0.0
         for p in range(STATE_SIZE):
-            factor = transition[i, p]
+            factor = matrices[TRANSITION, i, p]
             for j in range(STATE_SIZE):
-                product[i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
+                matrices[PRODUCT, i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
     for i in range(STATE_SIZE):
         for j in range(3):
-            predicted[i, j] = 0.0 + product[i, j] * decay
+            matrices[PREDICTED, i, j] = 0.0 + matrices[PRODUCT, i, j] * decay
         for j in range(3, STATE_SIZE):
-            predicted[i, j] = 0.0
+            matrices[PREDICTED, i, j] = 0.0
         for p in range(STATE_SIZE):
-            factor = product[i, p]
+            factor = matrices[PRODUCT, i, p]
             for j in range(3, STATE_SIZE):
-                predicted[i, j] += factor * transition[j, p]
+                matrices[PREDICTED, i, j] += factor * matrices[TRANSITION, j, p]
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     for j in range(3):
-        predicted[j, j] += rate_variance
+        matrices[PREDICTED, j, j] += rate_variance
     if c[WALK]:
         # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T), with the
         # rate noise of the interval integrated, 1/4 Q_omega dt^2 / 3
         walk = dt * (c[WALK_CONSTANT] + c[WALK_RATE] * rate_variance * dt)
         for a in range(4):
             for b in range(4):
-                predicted[3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
-            predicted[3 + a, 3 + a] += walk
+                matrices[PREDICTED, 3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
+            matrices[PREDICTED, 3 + a, 3 + a] += walk
 
 
 @njit
@@ -336,18 +334,19 @@ def fit_measurement(s, c, start, mag_usable, iterations, body, earth, weights, f
 def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
     """P- + R into matrices[NOISY]. R: the gyroscope block, then the fitted quaternion's block: isotropic
     (the paper), or in earth-frame inclination/heading directions with adaptive deviations."""
-    noisy = matrices[NOISY]
-    noisy[:] = matrices[PREDICTED]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            matrices[NOISY, i, j] = matrices[PREDICTED, i, j]
     for j in range(3):
-        noisy[j, j] += c[GYROSCOPE_VARIANCE]
+        matrices[NOISY, j, j] += c[GYROSCOPE_VARIANCE]
     heading_direction = multiply((0.0, 0.0, 0.0, 1.0), q)  # e_z * q: dq of a turn about up, dq = 1/2 Xi delta
     if not c[DECOUPLED_NOISE]:
         for a in range(4):
-            noisy[3 + a, 3 + a] += c[QUATERNION_VARIANCE]
+            matrices[NOISY, 3 + a, 3 + a] += c[QUATERNION_VARIANCE]
         if not mag_usable:  # no field: the fit keeps the predicted heading; say so in R, not only in z
             for a in range(4):
                 for b in range(4):
-                    noisy[3 + a, 3 + b] += 0.25 * LARGE_DEVIATION**2 * (heading_direction[a] * heading_direction[b])
+                    matrices[NOISY, 3 + a, 3 + b] += 0.25 * LARGE_DEVIATION**2 * (heading_direction[a] * heading_direction[b])
         return
     # variances of the fitted inclination (two directions) and heading, rad^2
     inclination = c[INCLINATION_VARIANCE]
@@ -365,47 +364,47 @@ def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
     turn = (heading - inclination) * 0.25
     for a in range(4):
         for b in range(4):
-            noisy[3 + a, 3 + b] += (q[a] * radial) * q[b] + (heading_direction[a] * turn) * heading_direction[b]
-        noisy[3 + a, 3 + a] += 0.25 * inclination
+            matrices[NOISY, 3 + a, 3 + b] += (q[a] * radial) * q[b] + (heading_direction[a] * turn) * heading_direction[b]
+        matrices[NOISY, 3 + a, 3 + a] += 0.25 * inclination
 
 
 @njit
 def update(s, measured, innovation, matrices):
     """H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P-, with L L^T = S,
     Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y (symmetrised)."""
-    predicted, lower, whitened, product, updated = matrices[PREDICTED], matrices[NOISY], matrices[WHITENED], matrices[PRODUCT], matrices[UPDATED]
+    # (matrices indexed in place: a view per matrix would cost its reference count at every row)
     for i in range(STATE_SIZE):
         innovation[i] = measured[i] - s[RATE + i]
     # L L^T = S in place (lower triangle); a pivot below 1e-300 is clamped there (NaN stays NaN)
     for j in range(STATE_SIZE):
-        pivot = lower[j, j]
+        pivot = matrices[LOWER, j, j]
         for p in range(j):
-            pivot -= lower[j, p] * lower[j, p]
+            pivot -= matrices[LOWER, j, p] * matrices[LOWER, j, p]
         root = math.sqrt(pivot if not pivot < 1e-300 else 1e-300)
-        lower[j, j] = root
+        matrices[LOWER, j, j] = root
         for i in range(j + 1, STATE_SIZE):
-            total = lower[i, j]
+            total = matrices[LOWER, i, j]
             for p in range(j):
-                total -= lower[i, p] * lower[j, p]
-            lower[i, j] = total / root
+                total -= matrices[LOWER, i, p] * matrices[LOWER, j, p]
+            matrices[LOWER, i, j] = total / root
     # Y = L^-1 P-, y = L^-1 (z - x-) by forward substitution
     for i in range(STATE_SIZE):
         for j in range(STATE_SIZE):
-            whitened[i, j] = predicted[i, j]
+            matrices[WHITENED, i, j] = matrices[PREDICTED, i, j]
         total = innovation[i]
         for p in range(i):
-            factor = lower[i, p]
+            factor = matrices[LOWER, i, p]
             for j in range(STATE_SIZE):
-                whitened[i, j] -= factor * whitened[p, j]
+                matrices[WHITENED, i, j] -= factor * matrices[WHITENED, p, j]
             total -= factor * innovation[p]
         for j in range(STATE_SIZE):
-            whitened[i, j] /= lower[i, i]
-        innovation[i] = total / lower[i, i]
+            matrices[WHITENED, i, j] /= matrices[LOWER, i, i]
+        innovation[i] = total / matrices[LOWER, i, i]
     # x = x- + Y^T y, q normalised
     for b in range(STATE_SIZE):
         total = 0.0
         for r in range(STATE_SIZE):
-            total += innovation[r] * whitened[r, b]
+            total += innovation[r] * matrices[WHITENED, r, b]
         s[RATE + b] += total
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
@@ -414,15 +413,15 @@ def update(s, measured, innovation, matrices):
     # the same order), so only its upper triangle is formed, and P[i, j] = P[j, i] is one sum
     for i in range(STATE_SIZE):
         for j in range(i, STATE_SIZE):
-            product[i, j] = 0.0
+            matrices[PRODUCT, i, j] = 0.0
     for p in range(STATE_SIZE):
         for i in range(STATE_SIZE):
-            factor = whitened[p, i]
+            factor = matrices[WHITENED, p, i]
             for j in range(i, STATE_SIZE):
-                product[i, j] += factor * whitened[p, j]
+                matrices[PRODUCT, i, j] += factor * matrices[WHITENED, p, j]
     for i in range(STATE_SIZE):
         for j in range(i, STATE_SIZE):
-            symmetric = ((predicted[i, j] - product[i, j]) + (predicted[j, i] - product[i, j])) * 0.5
+            symmetric = ((matrices[PREDICTED, i, j] - matrices[PRODUCT, i, j]) + (matrices[PREDICTED, j, i] - matrices[PRODUCT, i, j])) * 0.5
             s[COVARIANCE + STATE_SIZE * i + j] = symmetric
             s[COVARIANCE + STATE_SIZE * j + i] = symmetric
 

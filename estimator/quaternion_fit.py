@@ -51,12 +51,10 @@ def normal_equations(weights, work):
     """[J^T W J, J^T W eps] (eq. 23) into work rows 6-9, W = diag(weights[0] x3, weights[1] x3)."""
     for a in range(4):
         for b in range(5):
-            work[6 + a, b] = 0.0
-    for r in range(6):
-        for a in range(4):
-            weighted = weights[r // 3] * work[r, a]
-            for b in range(5):
-                work[6 + a, b] += weighted * work[r, b]
+            total = 0.0  # in a register: work's rows could alias, each += would be a store
+            for r in range(6):
+                total += (weights[r // 3] * work[r, a]) * work[r, b]
+            work[6 + a, b] = total
 
 
 @njit
