@@ -275,12 +275,30 @@ class MarinsBank:
         left), so many ticks of a suit can be one call. Returns q_E_S (k, 4), the bias-corrected
         rate (k, 3) rad/s and the covariance trace (k,), NaN for a row without a finite gyro and
         a finite non-zero accelerometer (its interval counts toward that filter's next sample)."""
-        if type(idx) is not np.ndarray or idx.ndim != 1:
+        try:  # the fast path: arrays of the kernel's types
+            count = len(idx)
+            q, rate, trace = np.empty((count, 4)), np.empty((count, 3)), np.empty(count)
+            bad = self._update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, self._no_field_rows(count) if mag is None else mag, dt, mag_valid, q, rate, trace, self._scratch)
+        except TypeError:  # lists, scalars, other dtypes or layouts, read-only arrays
             idx = np.asarray(idx, dtype=np.intp).reshape(-1)
-        count = len(idx)
-        q, rate, trace = np.empty((count, 4)), np.empty((count, 3)), np.empty(count)
-        self._update_into(idx, gyr, acc, mag, dt, mag_valid, q, rate, trace)
+            count = idx.shape[0]
+            q, rate, trace = np.empty((count, 4)), np.empty((count, 3)), np.empty(count)
+            self._update_into(idx, gyr, acc, mag, dt, mag_valid, q, rate, trace)
+            return q, rate, trace
+        if bad != -1:
+            self._refuse(idx, bad)
         return q, rate, trace
+
+    def _no_field_rows(self, count: int) -> np.ndarray:
+        """NaN magnetometer rows for a call without a magnetometer."""
+        if self._no_field.shape[0] != count:
+            self._no_field = np.full((count, 3), np.nan)
+        return self._no_field
+
+    def _refuse(self, idx, bad: int) -> None:
+        if bad == -2:
+            raise ValueError(f"arrays of {len(idx)} rows expected: gyr, acc, mag (k, 3), dt and mag_valid (k,)")
+        raise ValueError(f"filter index {int(idx[bad])} outside this bank of {self.n} filters")
 
     def _update_into(self, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace) -> None:
         """``update`` writing into q (k, 4), rate (k, 3), trace (k,) (C-contiguous float64).
@@ -288,21 +306,17 @@ class MarinsBank:
         Arrays of the kernel's types go straight in (it checks their shapes); anything else is
         converted once the typed call has refused it."""
         if mag is None:
-            mag = self._no_field
-            if mag.shape[0] != len(idx):
-                mag = self._no_field = np.full((len(idx), 3), np.nan)
+            mag = self._no_field_rows(len(idx))
         try:
             bad = self._update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace, self._scratch)
-        except TypeError:  # lists, scalars, other dtypes or layouts, read-only arrays
+        except TypeError:
             idx = np.require(np.asarray(idx, dtype=np.intp).reshape(-1), requirements=("C", "W"))
             count = idx.shape[0]
             gyr, acc, mag = _rows3(gyr, count), _rows3(acc, count), _rows3(mag, count)
             dt, mag_valid = _column(dt, count, np.float64), _column(mag_valid, count, np.bool_)
             bad = self._update_rows(self._rows, self._initialised, self._coefficients, idx, gyr, acc, mag, dt, mag_valid, q, rate, trace, self._scratch)
-        if bad == -2:
-            raise ValueError(f"arrays of {len(idx)} rows expected: gyr, acc, mag (k, 3), dt and mag_valid (k,)")
-        if bad >= 0:
-            raise ValueError(f"filter index {int(idx[bad])} outside this bank of {self.n} filters")
+        if bad != -1:
+            self._refuse(idx, bad)
 
     def _indices(self, idx) -> np.ndarray:
         idx = np.asarray(idx, dtype=np.intp).reshape(-1)

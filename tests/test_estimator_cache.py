@@ -16,9 +16,9 @@ WARM_UP = """
 import json, sys, time
 start = time.perf_counter()
 from margsuit import estimator
-from margsuit.estimator import kernel
+from margsuit.estimator import marins
 estimator.warm_up()
-stats = kernel.update_rows.stats
+stats = marins.typed_update_rows().stats  # the dispatcher the banks call
 print(json.dumps({"file": estimator.__file__, "seconds": time.perf_counter() - start,
                   "hits": sum(stats.cache_hits.values()), "misses": sum(stats.cache_misses.values())}))
 """

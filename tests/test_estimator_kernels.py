@@ -196,3 +196,20 @@ def test_estimate_recording_runs_in_blocks_and_reports_progress():
     head = bank.update(np.zeros(2000, dtype=np.intp), gyr[:2000], acc[:2000], mag[:2000], np.diff(time_s[:2000], prepend=0.0), np.ones(2000, bool))
     assert np.array_equal(result.q[:2000], head[0]) and np.array_equal(result.cov_trace[:2000], head[2])
     assert np.isfinite(result.q).all()
+
+
+def test_arrays_of_the_wrong_shape_or_read_only_are_refused_or_converted_never_compiled_for():
+    from margsuit.estimator import marins
+
+    gyr, acc, mag = samples(2, 3, seed=8)
+    bank, copy = make_bank("marins", 3), make_bank("marins", 3)
+    idx = np.arange(3)
+    with pytest.raises(ValueError, match="rows"):
+        bank.update(idx, gyr[0][:2], acc[0], mag[0], np.full(3, 0.01), np.ones(3, bool))  # float64 (2, 3): the kernel's type
+    read_only = [np.array(v) for v in (gyr[1], acc[1], mag[1])]
+    for v in read_only:
+        v.flags.writeable = False
+    a = bank.update(idx, *read_only, np.full(3, 0.01), np.ones(3, bool))
+    b = copy.update(idx, gyr[1], acc[1], mag[1], np.full(3, 0.01), np.ones(3, bool))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert len(marins.typed_update_rows().signatures) == 1  # one compiled version, whatever came in
