@@ -208,27 +208,27 @@ def predict(s, c, dt, corrected, matrices):
         q_inertial = normalize(multiply(q_inertial, gyro_increment))
         for a in range(4):
             s[GYROSCOPE_ORIENTATION + a] = q_inertial[a]
-    # P- = F P F^T + Q. F's zero blocks (rate rows beyond the diagonal) are skipped: a term
-    # 0 * P[p, j] (+-0) added to a sum started at +0.0 changes no bit of it (a finite P)
+    # P- = F P F^T + Q, each entry summed in a register over p ascending from +0.0 (the arrays
+    # could alias as far as the compiler knows: an entry summed in memory is a store per term).
+    # F's zero blocks (rate rows beyond the diagonal) are skipped: a term 0 * P[p, j] (+-0) added
+    # to a sum started at +0.0 changes no bit of it (a finite P)
     for i in range(3):
         for j in range(STATE_SIZE):
             matrices[PRODUCT, i, j] = 0.0 + decay * s[COVARIANCE + STATE_SIZE * i + j]
     for i in range(3, STATE_SIZE):
         for j in range(STATE_SIZE):
-            matrices[PRODUCT, i, j] = 0.0
-        for p in range(STATE_SIZE):
-            factor = matrices[TRANSITION, i, p]
-            for j in range(STATE_SIZE):
-                matrices[PRODUCT, i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[TRANSITION, i, p] * s[COVARIANCE + STATE_SIZE * p + j]
+            matrices[PRODUCT, i, j] = total
     for i in range(STATE_SIZE):
         for j in range(3):
             matrices[PREDICTED, i, j] = 0.0 + matrices[PRODUCT, i, j] * decay
         for j in range(3, STATE_SIZE):
-            matrices[PREDICTED, i, j] = 0.0
-        for p in range(STATE_SIZE):
-            factor = matrices[PRODUCT, i, p]
-            for j in range(3, STATE_SIZE):
-                matrices[PREDICTED, i, j] += factor * matrices[TRANSITION, j, p]
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[PRODUCT, i, p] * matrices[TRANSITION, j, p]
+            matrices[PREDICTED, i, j] = total
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     for j in range(3):
         matrices[PREDICTED, j, j] += rate_variance
@@ -388,17 +388,16 @@ def update(s, measured, innovation, matrices):
                 total -= matrices[LOWER, i, p] * matrices[LOWER, j, p]
             matrices[LOWER, i, j] = total / root
     # Y = L^-1 P-, y = L^-1 (z - x-) by forward substitution
+    # (each entry summed in a register, p ascending, as the paper's L^-1 is applied)
     for i in range(STATE_SIZE):
         for j in range(STATE_SIZE):
-            matrices[WHITENED, i, j] = matrices[PREDICTED, i, j]
+            total = matrices[PREDICTED, i, j]
+            for p in range(i):
+                total -= matrices[LOWER, i, p] * matrices[WHITENED, p, j]
+            matrices[WHITENED, i, j] = total / matrices[LOWER, i, i]
         total = innovation[i]
         for p in range(i):
-            factor = matrices[LOWER, i, p]
-            for j in range(STATE_SIZE):
-                matrices[WHITENED, i, j] -= factor * matrices[WHITENED, p, j]
-            total -= factor * innovation[p]
-        for j in range(STATE_SIZE):
-            matrices[WHITENED, i, j] /= matrices[LOWER, i, i]
+            total -= matrices[LOWER, i, p] * innovation[p]
         innovation[i] = total / matrices[LOWER, i, i]
     # x = x- + Y^T y, q normalised
     for b in range(STATE_SIZE):
@@ -409,19 +408,14 @@ def update(s, measured, innovation, matrices):
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
         s[QUATERNION + a] = q[a]
-    # P = P- - Y^T Y, symmetrised. Y^T Y is symmetric bit for bit (the same products summed in
-    # the same order), so only its upper triangle is formed, and P[i, j] = P[j, i] is one sum
+    # P = P- - Y^T Y, symmetrised. (Y^T Y)[i, j] = (Y^T Y)[j, i] bit for bit (the same products
+    # summed in the same order), so P[i, j] = P[j, i] is one sum, over the upper triangle
     for i in range(STATE_SIZE):
         for j in range(i, STATE_SIZE):
-            matrices[PRODUCT, i, j] = 0.0
-    for p in range(STATE_SIZE):
-        for i in range(STATE_SIZE):
-            factor = matrices[WHITENED, p, i]
-            for j in range(i, STATE_SIZE):
-                matrices[PRODUCT, i, j] += factor * matrices[WHITENED, p, j]
-    for i in range(STATE_SIZE):
-        for j in range(i, STATE_SIZE):
-            symmetric = ((matrices[PREDICTED, i, j] - matrices[PRODUCT, i, j]) + (matrices[PREDICTED, j, i] - matrices[PRODUCT, i, j])) * 0.5
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[WHITENED, p, i] * matrices[WHITENED, p, j]
+            symmetric = ((matrices[PREDICTED, i, j] - total) + (matrices[PREDICTED, j, i] - total)) * 0.5
             s[COVARIANCE + STATE_SIZE * i + j] = symmetric
             s[COVARIANCE + STATE_SIZE * j + i] = symmetric
 
