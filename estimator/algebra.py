@@ -11,7 +11,12 @@ import math
 
 import numba
 
-njit = numba.njit(cache=True, error_model="numpy")  # numpy semantics: x / 0 is inf or NaN, not an exception
+# numpy semantics: x / 0 is inf or NaN, not an exception. The filter's steps allocate nothing, so
+# they are compiled without numba's reference counting (_nrt=False): an array handed to a step
+# that calls out (expm1, sin) would otherwise cost two atomic counts at every call, 10 % of the
+# filter; a function that makes an array (np.empty) is ``njit_allocating``.
+njit = numba.njit(cache=True, error_model="numpy", _nrt=False)
+njit_allocating = numba.njit(cache=True, error_model="numpy")
 
 # An array view handed to another compiled function costs about 25 ns (its reference count is
 # taken and released atomically): the filter passes whole arrays, row offsets and tuples instead.

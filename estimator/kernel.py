@@ -37,6 +37,7 @@ from margsuit.estimator.algebra import (
     matrix_vector,
     multiply,
     njit,
+    njit_allocating,
     normalize,
     rotation_jacobian,
     rotation_matrix,
@@ -528,7 +529,9 @@ def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, matrices, matrix, f
         else:
             innovation_matrix[i, i] += c[MAGNETOMETER_VARIANCE] if mag_usable else LARGE_DEVIATION**2
     cholesky_lower(innovation_matrix)
-    gain_transposed[:] = projected  # S^-1 H P- = K^T
+    for i in range(9):  # S^-1 H P- = K^T (copied entry by entry: a slice copy may allocate)
+        for j in range(STATE_SIZE):
+            gain_transposed[i, j] = projected[i, j]
     forward_substitute(innovation_matrix, gain_transposed)
     backward_substitute_transposed(innovation_matrix, gain_transposed)
     for i in range(STATE_SIZE):
@@ -595,7 +598,7 @@ def check_shapes(count, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out
     return rows3 and dt.shape[0] == count and mag_valid.shape[0] == count and q_out.shape == (count, 4) and trace_out.shape[0] == count and scratch.shape[0] == SCRATCH_SIZE
 
 
-@njit
+@njit_allocating
 def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
     """Row j is one sample of filter idx[j], in order (an index may repeat: a later row sees the
     state its earlier rows left). Writes q_E_S, rate and the covariance trace of each row (NaN

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from margsuit.estimator import quaternion as quat
-from margsuit.estimator.algebra import njit, normalize, rotation_jacobian, solve_augmented
+from margsuit.estimator.algebra import njit, njit_allocating, normalize, rotation_jacobian, solve_augmented
 
 GAUSS_NEWTON_PRIOR = 1e-6  # mu: weight of |q - start|^2, keeps heading where it started without a field
 
@@ -27,7 +27,7 @@ GAUSS_NEWTON_PRIOR = 1e-6  # mu: weight of |q - start|^2, keeps heading where it
 WORKSPACE_SHAPE = (16, 5)
 
 
-@njit
+@njit_allocating
 def fit_workspace():
     """Scratch of one fit, WORKSPACE_SHAPE."""
     return np.empty(WORKSPACE_SHAPE)
@@ -111,7 +111,7 @@ def fit(q, start, body, earth, weights, iterations, newton, work):
         q[a] = unit[a]
 
 
-@njit
+@njit_allocating
 def fit_many(starts, body, earth, weights, iterations, newton, out):
     """``fit`` of k problems: starts (k, 4), body and earth (k, 2, 3), weights (k, 2) -> out (k, 4)."""
     work = fit_workspace()
@@ -119,7 +119,7 @@ def fit_many(starts, body, earth, weights, iterations, newton, out):
         fit(out[k], starts[k], body[k], earth[k], weights[k], iterations, newton, work)
 
 
-@njit
+@njit_allocating
 def step_many(q, body, earth, weights, newton, out):
     """One step (not normalised for Gauss-Newton, prior at q itself) of k problems, for tests."""
     work = fit_workspace()
