@@ -37,7 +37,6 @@ from margsuit.estimator.algebra import (
     matrix_vector,
     multiply,
     njit,
-    njit_allocating,
     normalize,
     rotation_jacobian,
     rotation_matrix,
@@ -598,7 +597,7 @@ def check_shapes(count, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out
     return rows3 and dt.shape[0] == count and mag_valid.shape[0] == count and q_out.shape == (count, 4) and trace_out.shape[0] == count and scratch.shape[0] == SCRATCH_SIZE
 
 
-@njit_allocating
+@njit
 def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
     """Row j is one sample of filter idx[j], in order (an index may repeat: a later row sees the
     state its earlier rows left). Writes q_E_S, rate and the covariance trace of each row (NaN

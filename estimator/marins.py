@@ -243,7 +243,7 @@ def typed_update_rows():
     """kernel.update_rows compiled (or loaded from numba's cache) for UPDATE_ROWS_TYPES only: a
     call with other types raises TypeError instead of compiling a new version, so the wrapper
     needs no type checks of its own on the fast path (about 1 us a call)."""
-    return numba.njit([UPDATE_ROWS_TYPES], cache=True, error_model="numpy")(k.update_rows.py_func)
+    return numba.njit([UPDATE_ROWS_TYPES], cache=True, error_model="numpy", _nrt=False)(k.update_rows.py_func)  # as algebra.njit
 
 
 class MarinsBank:
