@@ -18,8 +18,8 @@ import numba
 njit = numba.njit(cache=True, error_model="numpy", _nrt=False)
 njit_allocating = numba.njit(cache=True, error_model="numpy")
 
-# An array view handed to another compiled function costs about 25 ns (its reference count is
-# taken and released atomically): the filter passes whole arrays, row offsets and tuples instead.
+# The filter passes whole arrays, row offsets and tuples between its functions rather than views
+# made at every call (each is a struct built and, with reference counting, counted).
 
 
 @njit

@@ -112,9 +112,9 @@ ACCELEROMETER_VARIANCE = 41  # first approach: R of each normalised acceleromete
 MAGNETOMETER_VARIANCE = 42  # first approach: R of each normalised magnetometer component
 COEFFICIENTS = 43
 
-# scratch of a call (made once per call in update_rows, reused by every row; nothing in it
-# outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
-# Y = L^-1 P-, P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
+# scratch (the bank's, carved by update_rows, reused by every row; nothing in it outlives a
+# step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L), Y = L^-1 P-,
+# the first approach's P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
 # (9 x 7), H P- H^T + R, K^T (9 x 7), a rotation Jacobian (3 x 4).
 TRANSITION, PRODUCT, PREDICTED, NOISY, WHITENED, UPDATED = range(6)
 LOWER = NOISY  # S = P- + R is factored in place into L
@@ -126,8 +126,8 @@ def fading(dt, rate):
     return -math.expm1(dt * rate)
 
 
-# P is read and written in place as s[COVARIANCE + STATE_SIZE * i + j] (a view of it handed around
-# would cost its reference count at every call)
+# P is read and written in place as s[COVARIANCE + STATE_SIZE * i + j] (no view of it made at
+# every call)
 
 
 # --- the steps ------------------------------------------------------------------------------------
@@ -372,7 +372,7 @@ def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
 def update(s, measured, innovation, matrices):
     """H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P-, with L L^T = S,
     Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y (symmetrised)."""
-    # (matrices indexed in place: a view per matrix would cost its reference count at every row)
+    # (matrices indexed in place, not through a view per matrix made at every row)
     for i in range(STATE_SIZE):
         innovation[i] = measured[i] - s[RATE + i]
     # L L^T = S in place (lower triangle); a pivot below 1e-300 is clamped there (NaN stays NaN)
