@@ -135,11 +135,12 @@ OFFSET_TOLERANCE = 50  # uT, a residual beyond it is a misfit
 OFFSET_SETTLE_TIME = 51  # s of fit before b is applied
 COEFFICIENTS = 52
 
-# scratch of a call (made once per call in update_rows, reused by every row; nothing in it
-# outlives a step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L),
-# Y = L^-1 P-, P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
+# scratch (the bank's, carved by update_rows, reused by every row; nothing in it outlives a
+# step): matrices (6, 7, 7) are F, F P, P-, P- + R (then its Cholesky factor L), Y = L^-1 P-,
+# the first approach's P before symmetrising; first (5, 9, 9): the first approach's H (9 x 7), H P-
 # (9 x 7), H P- H^T + R, K^T (9 x 7), a rotation Jacobian (3 x 4).
 TRANSITION, PRODUCT, PREDICTED, NOISY, WHITENED, UPDATED = range(6)
+LOWER = NOISY  # S = P- + R is factored in place into L
 
 
 @njit
@@ -148,8 +149,8 @@ def fading(dt, rate):
     return -math.expm1(dt * rate)
 
 
-# P is read and written in place as s[COVARIANCE + STATE_SIZE * i + j] (a view of it handed around
-# would cost its reference count at every call)
+# P is read and written in place as s[COVARIANCE + STATE_SIZE * i + j] (no view of it made at
+# every call)
 
 
 # --- the steps ------------------------------------------------------------------------------------
@@ -213,17 +214,16 @@ def predict(s, c, dt, corrected, matrices):
     increment = increment_of((rate[0] * dt, rate[1] * dt, rate[2] * dt), c[EXACT_INTEGRATION])
     # F = [[e^(-dt/tau) I, 0], [dn+/domega, dn+/dn]]: dn+/domega = dt/2 n * [0, e_j],
     # dn+/dn = R(increment) (column b: e_b * increment)
-    transition = matrices[TRANSITION]
     half_dt_q = (0.5 * dt * q[0], 0.5 * dt * q[1], 0.5 * dt * q[2], 0.5 * dt * q[3])
     for j in range(3):
-        transition[j, j] = decay
+        matrices[TRANSITION, j, j] = decay
         column = multiply(half_dt_q, (0.0, 1.0 if j == 0 else 0.0, 1.0 if j == 1 else 0.0, 1.0 if j == 2 else 0.0))
         for a in range(4):
-            transition[3 + a, j] = column[a]
+            matrices[TRANSITION, 3 + a, j] = column[a]
     for b in range(4):
         column = multiply((1.0 if b == 0 else 0.0, 1.0 if b == 1 else 0.0, 1.0 if b == 2 else 0.0, 1.0 if b == 3 else 0.0), increment)
         for a in range(4):
-            transition[3 + a, 3 + b] = column[a]
+            matrices[TRANSITION, 3 + a, 3 + b] = column[a]
     q_predicted = normalize(multiply(q, increment))  # n+ = n * increment, normalised (eq. 15)
     for j in range(3):
         s[RATE + j] = decay * rate[j]
@@ -235,40 +235,44 @@ def predict(s, c, dt, corrected, matrices):
         q_inertial = normalize(multiply(q_inertial, gyro_increment))
         for a in range(4):
             s[GYROSCOPE_ORIENTATION + a] = q_inertial[a]
-    # P- = F P F^T + Q (the loops sized STATE_SIZE, a constant: unrolled by the compiler)
-    product = matrices[PRODUCT]
-    predicted = matrices[PREDICTED]
-    for i in range(STATE_SIZE):
+    # P- = F P F^T + Q, each entry summed in a register over p ascending from +0.0 (the arrays
+    # could alias as far as the compiler knows: an entry summed in memory is a store per term).
+    # F's zero blocks (rate rows beyond the diagonal) are skipped: a term 0 * P[p, j] (+-0) added
+    # to a sum started at +0.0 changes no bit of it (a finite P)
+    for i in range(3):
         for j in range(STATE_SIZE):
-            product[i, j] = 0.0
-        for p in range(STATE_SIZE):
-            factor = transition[i, p]
-            for j in range(STATE_SIZE):
-                product[i, j] += factor * s[COVARIANCE + STATE_SIZE * p + j]
-    for i in range(STATE_SIZE):
+            matrices[PRODUCT, i, j] = 0.0 + decay * s[COVARIANCE + STATE_SIZE * i + j]
+    for i in range(3, STATE_SIZE):
         for j in range(STATE_SIZE):
-            predicted[i, j] = 0.0
-        for p in range(STATE_SIZE):
-            factor = product[i, p]
-            for j in range(STATE_SIZE):
-                predicted[i, j] += factor * transition[j, p]
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[TRANSITION, i, p] * s[COVARIANCE + STATE_SIZE * p + j]
+            matrices[PRODUCT, i, j] = total
+    for i in range(STATE_SIZE):
+        for j in range(3):
+            matrices[PREDICTED, i, j] = 0.0 + matrices[PRODUCT, i, j] * decay
+        for j in range(3, STATE_SIZE):
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[PRODUCT, i, p] * matrices[TRANSITION, j, p]
+            matrices[PREDICTED, i, j] = total
     rate_variance = c[RATE_VARIANCE] * fading(dt, c[RATE_DECAY_TWICE])  # sigma^2 (1 - e^(-2 dt/tau))
     if gyroscope_input:
         for i in range(3):  # the input is not a state: its block stays sigma_g^2 I, uncorrelated
             for j in range(3, STATE_SIZE):
-                predicted[i, j] = 0.0
-                predicted[j, i] = 0.0
+                matrices[PREDICTED, i, j] = 0.0
+                matrices[PREDICTED, j, i] = 0.0
     else:  # (with the input, the rate process's variance only turns q within the interval, below)
         for j in range(3):
-            predicted[j, j] += rate_variance
+            matrices[PREDICTED, j, j] += rate_variance
     if c[WALK]:
         # random walk of the orientation, tangent to the unit sphere: walk (I - q q^T), with the
         # rate noise of the interval integrated, 1/4 Q_omega dt^2 / 3
         walk = dt * (c[WALK_CONSTANT] + c[WALK_RATE] * rate_variance * dt)
         for a in range(4):
             for b in range(4):
-                predicted[3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
-            predicted[3 + a, 3 + a] += walk
+                matrices[PREDICTED, 3 + a, 3 + b] -= (walk * q_predicted[a]) * q_predicted[b]
+            matrices[PREDICTED, 3 + a, 3 + a] += walk
 
 
 @njit
@@ -379,18 +383,19 @@ def fit_measurement(s, c, start, mag_usable, iterations, body, earth, weights, f
 def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
     """P- + R into matrices[NOISY]. R: the gyroscope block, then the fitted quaternion's block: isotropic
     (the paper), or in earth-frame inclination/heading directions with adaptive deviations."""
-    noisy = matrices[NOISY]
-    noisy[:] = matrices[PREDICTED]
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            matrices[NOISY, i, j] = matrices[PREDICTED, i, j]
     for j in range(3):
-        noisy[j, j] += c[GYROSCOPE_VARIANCE]
+        matrices[NOISY, j, j] += c[GYROSCOPE_VARIANCE]
     heading_direction = multiply((0.0, 0.0, 0.0, 1.0), q)  # e_z * q: dq of a turn about up, dq = 1/2 Xi delta
     if not c[DECOUPLED_NOISE]:
         for a in range(4):
-            noisy[3 + a, 3 + a] += c[QUATERNION_VARIANCE]
+            matrices[NOISY, 3 + a, 3 + a] += c[QUATERNION_VARIANCE]
         if not mag_usable:  # no field: the fit keeps the predicted heading; say so in R, not only in z
             for a in range(4):
                 for b in range(4):
-                    noisy[3 + a, 3 + b] += 0.25 * LARGE_DEVIATION**2 * (heading_direction[a] * heading_direction[b])
+                    matrices[NOISY, 3 + a, 3 + b] += 0.25 * LARGE_DEVIATION**2 * (heading_direction[a] * heading_direction[b])
         return
     # variances of the fitted inclination (two directions) and heading, rad^2
     inclination = c[INCLINATION_VARIANCE]
@@ -408,66 +413,60 @@ def add_measurement_noise(c, q, acc_norm, mag_usable, matrices):
     turn = (heading - inclination) * 0.25
     for a in range(4):
         for b in range(4):
-            noisy[3 + a, 3 + b] += (q[a] * radial) * q[b] + (heading_direction[a] * turn) * heading_direction[b]
-        noisy[3 + a, 3 + a] += 0.25 * inclination
+            matrices[NOISY, 3 + a, 3 + b] += (q[a] * radial) * q[b] + (heading_direction[a] * turn) * heading_direction[b]
+        matrices[NOISY, 3 + a, 3 + a] += 0.25 * inclination
 
 
 @njit
 def update(s, measured, innovation, matrices):
     """H = I: K = P- S^-1, S = P- + R; x = x- + K (z - x-); P = P- - P- S^-1 P-, with L L^T = S,
     Y = L^-1 P-, y = L^-1 (z - x-): K (z - x-) = Y^T y, P = P- - Y^T Y (symmetrised)."""
-    predicted, lower, whitened, product, updated = matrices[PREDICTED], matrices[NOISY], matrices[WHITENED], matrices[PRODUCT], matrices[UPDATED]
+    # (matrices indexed in place, not through a view per matrix made at every row)
     for i in range(STATE_SIZE):
         innovation[i] = measured[i] - s[RATE + i]
     # L L^T = S in place (lower triangle); a pivot below 1e-300 is clamped there (NaN stays NaN)
     for j in range(STATE_SIZE):
-        pivot = lower[j, j]
+        pivot = matrices[LOWER, j, j]
         for p in range(j):
-            pivot -= lower[j, p] * lower[j, p]
+            pivot -= matrices[LOWER, j, p] * matrices[LOWER, j, p]
         root = math.sqrt(pivot if not pivot < 1e-300 else 1e-300)
-        lower[j, j] = root
+        matrices[LOWER, j, j] = root
         for i in range(j + 1, STATE_SIZE):
-            total = lower[i, j]
+            total = matrices[LOWER, i, j]
             for p in range(j):
-                total -= lower[i, p] * lower[j, p]
-            lower[i, j] = total / root
+                total -= matrices[LOWER, i, p] * matrices[LOWER, j, p]
+            matrices[LOWER, i, j] = total / root
     # Y = L^-1 P-, y = L^-1 (z - x-) by forward substitution
+    # (each entry summed in a register, p ascending, as the paper's L^-1 is applied)
     for i in range(STATE_SIZE):
         for j in range(STATE_SIZE):
-            whitened[i, j] = predicted[i, j]
+            total = matrices[PREDICTED, i, j]
+            for p in range(i):
+                total -= matrices[LOWER, i, p] * matrices[WHITENED, p, j]
+            matrices[WHITENED, i, j] = total / matrices[LOWER, i, i]
         total = innovation[i]
         for p in range(i):
-            factor = lower[i, p]
-            for j in range(STATE_SIZE):
-                whitened[i, j] -= factor * whitened[p, j]
-            total -= factor * innovation[p]
-        for j in range(STATE_SIZE):
-            whitened[i, j] /= lower[i, i]
-        innovation[i] = total / lower[i, i]
+            total -= matrices[LOWER, i, p] * innovation[p]
+        innovation[i] = total / matrices[LOWER, i, i]
     # x = x- + Y^T y, q normalised
     for b in range(STATE_SIZE):
         total = 0.0
         for r in range(STATE_SIZE):
-            total += innovation[r] * whitened[r, b]
+            total += innovation[r] * matrices[WHITENED, r, b]
         s[RATE + b] += total
     q = normalize((s[QUATERNION], s[QUATERNION + 1], s[QUATERNION + 2], s[QUATERNION + 3]))
     for a in range(4):
         s[QUATERNION + a] = q[a]
-    # P = P- - Y^T Y, symmetrised
+    # P = P- - Y^T Y, symmetrised. (Y^T Y)[i, j] = (Y^T Y)[j, i] bit for bit (the same products
+    # summed in the same order), so P[i, j] = P[j, i] is one sum, over the upper triangle
     for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            product[i, j] = 0.0
-    for p in range(STATE_SIZE):
-        for i in range(STATE_SIZE):
-            factor = whitened[p, i]
-            for j in range(STATE_SIZE):
-                product[i, j] += factor * whitened[p, j]
-    for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            updated[i, j] = predicted[i, j] - product[i, j]
-    for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            s[COVARIANCE + STATE_SIZE * i + j] = (updated[i, j] + updated[j, i]) * 0.5
+        for j in range(i, STATE_SIZE):
+            total = 0.0
+            for p in range(STATE_SIZE):
+                total += matrices[WHITENED, p, i] * matrices[WHITENED, p, j]
+            symmetric = ((matrices[PREDICTED, i, j] - total) + (matrices[PREDICTED, j, i] - total)) * 0.5
+            s[COVARIANCE + STATE_SIZE * i + j] = symmetric
+            s[COVARIANCE + STATE_SIZE * j + i] = symmetric
 
 
 @njit
@@ -689,7 +688,9 @@ def first_approach_step(s, c, gyr, acc, mag, dt, mag_usable, matrices, matrix, f
         else:
             innovation_matrix[i, i] += c[MAGNETOMETER_VARIANCE] if mag_usable else LARGE_DEVIATION**2
     cholesky_lower(innovation_matrix)
-    gain_transposed[:] = projected  # S^-1 H P- = K^T
+    for i in range(9):  # S^-1 H P- = K^T (copied entry by entry: a slice copy may allocate)
+        for j in range(STATE_SIZE):
+            gain_transposed[i, j] = projected[i, j]
     forward_substitute(innovation_matrix, gain_transposed)
     backward_substitute_transposed(innovation_matrix, gain_transposed)
     for i in range(STATE_SIZE):
@@ -718,27 +719,68 @@ def check_indices(idx, n):
     return -1
 
 
+# the scratch of a bank (update_rows carves it into the arrays below once per call; nothing in it
+# outlives a step, and F's zero blocks are never written): name -> (offset, shape)
+SCRATCH_LAYOUT = {}
+SCRATCH_SIZE = 0
+for _name, _shape in (
+    ("matrices", (6, STATE_SIZE, STATE_SIZE)),
+    ("first", (5, 9, 9)),
+    ("fit_work", quaternion_fit.WORKSPACE_SHAPE),
+    ("measured", (STATE_SIZE,)),  # z = [gyro - bias, fitted quaternion]
+    ("innovation", (STATE_SIZE,)),  # z - x-, then y = L^-1 (z - x-)
+    ("residual", (9,)),  # the first approach's z - h(x-)
+    ("body", (2, 3)),  # [up, field direction] in the sensor frame
+    ("earth", (2, 3)),  # [up, field direction] in the earth frame
+    ("weights", (2,)),  # of the fit: [gravity, field]
+    ("fitted", (4,)),  # the fitted quaternion
+    ("matrix", (3, 3)),  # M(q-)
+    ("inertial_matrix", (3, 3)),  # M(q_I_S)
+):
+    SCRATCH_LAYOUT[_name] = (SCRATCH_SIZE, _shape)
+    SCRATCH_SIZE += int(np.prod(_shape))
+del _name, _shape
+MATRICES, FIRST, FIT_WORK, MEASURED, INNOVATION, RESIDUAL, BODY, EARTH, WEIGHTS, FITTED, MATRIX, INERTIAL_MATRIX = (offset for offset, _ in SCRATCH_LAYOUT.values())
+WORKSPACE_ROWS, WORKSPACE_COLUMNS = quaternion_fit.WORKSPACE_SHAPE
+
+
+def new_scratch():
+    """The scratch of one bank: zeros (F's zero blocks stay so)."""
+    return np.zeros(SCRATCH_SIZE)
+
+
 @njit
-def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out):
+def check_shapes(count, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
+    """Whether every array has the shape of a call of ``count`` rows (the compiled loop reads
+    and writes without bounds checks)."""
+    rows3 = gyr.shape == (count, 3) and acc.shape == (count, 3) and mag.shape == (count, 3) and rate_out.shape == (count, 3)
+    return rows3 and dt.shape[0] == count and mag_valid.shape[0] == count and q_out.shape == (count, 4) and trace_out.shape[0] == count and scratch.shape[0] == SCRATCH_SIZE
+
+
+@njit
+def update_rows(state, initialised, c, idx, gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch):
     """Row j is one sample of filter idx[j], in order (an index may repeat: a later row sees the
     state its earlier rows left). Writes q_E_S, rate and the covariance trace of each row (NaN
-    for a sample without a finite gyro and a finite non-zero accelerometer). Returns the
-    position of an index outside the bank (nothing done then), or -1."""
+    for a sample without a finite gyro and a finite non-zero accelerometer); ``scratch``: the
+    bank's (new_scratch). Returns the position of an index outside the bank, or -2 for an array
+    of the wrong shape (nothing done then), or -1."""
+    if not check_shapes(idx.shape[0], gyr, acc, mag, dt, mag_valid, q_out, rate_out, trace_out, scratch) or state.shape[1] != STATE_COLUMNS or initialised.shape[0] != state.shape[0] or c.shape[0] != COEFFICIENTS:
+        return -2
     bad = check_indices(idx, state.shape[0])
     if bad >= 0:
         return bad
-    matrices = np.zeros((6, STATE_SIZE, STATE_SIZE))
-    first = np.zeros((5, 9, 9))
-    fit_work = quaternion_fit.fit_workspace()
-    measured = np.empty(STATE_SIZE)  # z = [gyro - bias, fitted quaternion]
-    innovation = np.empty(STATE_SIZE)  # z - x-, then y = L^-1 (z - x-)
-    residual = np.empty(9)  # the first approach's z - h(x-)
-    body = np.empty((2, 3))  # [up, field direction] in the sensor frame
-    earth = np.zeros((2, 3))  # [up, field direction] in the earth frame
-    weights = np.empty(2)  # of the fit: [gravity, field]
-    fitted = np.empty(4)  # the fitted quaternion
-    matrix = np.empty((3, 3))  # M(q-)
-    inertial_matrix = np.empty((3, 3))  # M(q_I_S)
+    matrices = scratch[MATRICES : MATRICES + 6 * STATE_SIZE * STATE_SIZE].reshape((6, STATE_SIZE, STATE_SIZE))
+    first = scratch[FIRST : FIRST + 5 * 81].reshape((5, 9, 9))
+    fit_work = scratch[FIT_WORK : FIT_WORK + WORKSPACE_ROWS * WORKSPACE_COLUMNS].reshape((WORKSPACE_ROWS, WORKSPACE_COLUMNS))
+    measured = scratch[MEASURED : MEASURED + STATE_SIZE]
+    innovation = scratch[INNOVATION : INNOVATION + STATE_SIZE]
+    residual = scratch[RESIDUAL : RESIDUAL + 9]
+    body = scratch[BODY : BODY + 6].reshape((2, 3))
+    earth = scratch[EARTH : EARTH + 6].reshape((2, 3))
+    weights = scratch[WEIGHTS : WEIGHTS + 2]
+    fitted = scratch[FITTED : FITTED + 4]
+    matrix = scratch[MATRIX : MATRIX + 9].reshape((3, 3))
+    inertial_matrix = scratch[INERTIAL_MATRIX : INERTIAL_MATRIX + 9].reshape((3, 3))
     for j in range(idx.shape[0]):
         i = idx[j]
         s = state[i]

@@ -16,17 +16,21 @@ from __future__ import annotations
 import numpy as np
 
 from margsuit.estimator import quaternion as quat
-from margsuit.estimator.algebra import njit, normalize, rotation_jacobian, solve_augmented
+from margsuit.estimator.algebra import njit, njit_allocating, normalize, rotation_jacobian, solve_augmented
 
 GAUSS_NEWTON_PRIOR = 1e-6  # mu: weight of |q - start|^2, keeps heading where it started without a field
 
 
 
-@njit
+# scratch of one fit: J in rows 0-5 with eps beside it in column 4 (eq. 20-22), J^T W J in rows
+# 6-9 with J^T W eps beside it, a basis quaternion's J in rows 10-12
+WORKSPACE_SHAPE = (16, 5)
+
+
+@njit_allocating
 def fit_workspace():
-    """Scratch of one fit (16, 5): J in rows 0-5 with eps beside it in column 4 (eq. 20-22),
-    J^T W J in rows 6-9 with J^T W eps beside it, a basis quaternion's J in rows 10-12."""
-    return np.empty((16, 5))
+    """Scratch of one fit, WORKSPACE_SHAPE."""
+    return np.empty(WORKSPACE_SHAPE)
 
 
 @njit
@@ -47,12 +51,10 @@ def normal_equations(weights, work):
     """[J^T W J, J^T W eps] (eq. 23) into work rows 6-9, W = diag(weights[0] x3, weights[1] x3)."""
     for a in range(4):
         for b in range(5):
-            work[6 + a, b] = 0.0
-    for r in range(6):
-        for a in range(4):
-            weighted = weights[r // 3] * work[r, a]
-            for b in range(5):
-                work[6 + a, b] += weighted * work[r, b]
+            total = 0.0  # in a register: work's rows could alias, each += would be a store
+            for r in range(6):
+                total += (weights[r // 3] * work[r, a]) * work[r, b]
+            work[6 + a, b] = total
 
 
 @njit
@@ -109,7 +111,7 @@ def fit(q, start, body, earth, weights, iterations, newton, work):
         q[a] = unit[a]
 
 
-@njit
+@njit_allocating
 def fit_many(starts, body, earth, weights, iterations, newton, out):
     """``fit`` of k problems: starts (k, 4), body and earth (k, 2, 3), weights (k, 2) -> out (k, 4)."""
     work = fit_workspace()
@@ -117,7 +119,7 @@ def fit_many(starts, body, earth, weights, iterations, newton, out):
         fit(out[k], starts[k], body[k], earth[k], weights[k], iterations, newton, work)
 
 
-@njit
+@njit_allocating
 def step_many(q, body, earth, weights, newton, out):
     """One step (not normalised for Gauss-Newton, prior at q itself) of k problems, for tests."""
     work = fit_workspace()
