@@ -8,7 +8,7 @@ import numpy as np
 
 from margsuit.server.acquisition.simulator import Simulator, SimulatorParams
 from margsuit.server.recording.mcap_io import decode_json, message_type_of_key, open_recording
-from margsuit.server.recording.reestimate import reestimate_batches, reestimator_for
+from margsuit.server.recording.reestimate import Reestimation
 from margsuit.server.recording.recorder import _File
 from margsuit.server.transport import bus, messages
 from margsuit.skeleton.calibration import Calibration
@@ -44,17 +44,16 @@ def write_recording(path: str, with_refusal: bool, with_calibration: bool = True
 
 
 def reestimated(path: str) -> list:
-    """Every re-estimated tick of a recording: its suit, time, orientations and pose."""
-    ticks = []
+    """Every re-estimated orientation and pose of a recording, as arrays."""
     with open_recording(path) as recording:
-        recording.scan()
-        with reestimator_for(recording, parallel=False) as reestimator:
-            for batch in reestimate_batches(recording, reestimator):
-                for tick in batch:
-                    pose = tick.pose()
-                    ticks.append((tick.suit, pose.t_ns, pose.q, pose.positions, pose.angles,
-                                  [(segment, o.q, o.cov_trace) for segment, o in tick.orientations()]))
-    return ticks
+        reestimation = Reestimation.of(recording)
+        frames = [reestimation.run(block) for block in recording.blocks()] + [reestimation.finish()]
+    columns = ("sample_t_ns", "segment", "q", "cov_trace", "pose_t_ns", "q_E_B", "positions", "angles")
+    return [np.concatenate([getattr(frame, name) for frame in frames]) for name in columns]
+
+
+def same(a: list, b: list) -> bool:
+    return all(x.shape == y.shape and np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b))
 
 
 def test_a_refusal_is_recorded_with_its_schema_and_changes_no_reestimation(tmp_path):
@@ -67,8 +66,8 @@ def test_a_refusal_is_recorded_with_its_schema_and_changes_no_reestimation(tmp_p
         kept = [decode_json(m) for m in recording.messages() if m.topic.endswith("/calibration_refusal")]
     assert [r.reason for r in kept] == ["the wearer was moving during the npose: pelvis (7 deg)"] * 2
     expected, got = reestimated(plain), reestimated(refused)
-    assert len(expected) >= 150
-    assert got == expected
+    assert len(expected[4]) >= 150  # poses
+    assert same(got, expected)
     # The recorded calibration does act on the re-estimation: the comparison above can tell.
     write_recording(str(tmp_path / "uncalibrated.mcap"), with_refusal=False, with_calibration=False)
-    assert reestimated(str(tmp_path / "uncalibrated.mcap")) != expected
+    assert not same(reestimated(str(tmp_path / "uncalibrated.mcap")), expected)
