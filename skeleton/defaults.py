@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from margsuit.skeleton.body import BodyModel
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # numpy comes with the body model: not imported by who only needs the constants
+    from margsuit.skeleton.body import BodyModel
 
 DEFAULT_HEIGHT_M = 1.75  # m, the wearer's height when no body model is given
 DEFAULT_ROOT = "feet"  # the root placed by foot contact (skeleton.posture.ROOTS)
@@ -10,4 +13,6 @@ DEFAULT_ROOT = "feet"  # the root placed by foot contact (skeleton.posture.ROOTS
 
 def default_body() -> BodyModel:
     """The body model of a wearer of DEFAULT_HEIGHT_M."""
+    from margsuit.skeleton.body import BodyModel
+
     return BodyModel.from_height(DEFAULT_HEIGHT_M)

@@ -73,7 +73,7 @@ def test_a_second_worker_with_the_same_id_is_refused_and_exits_2(endpoint):
 
 
 def test_a_restart_after_a_non_finite_output_keeps_the_gyro_bias_and_field_reference():
-    """The filter's carry-over rule: what it learnt survives a restart. Reset, as before, cleared them."""
+    """The filter's carry-over rule: what it learnt survives a restart."""
     received: list[Orientation] = []
     with bus.open_session() as session:
         worker = Worker(session, "marins")
@@ -94,7 +94,7 @@ def test_a_restart_after_a_non_finite_output_keeps_the_gyro_bias_and_field_refer
         state = bank.get_state()
         state.gyroscope_bias[row] = [0.01, -0.02, 0.005]  # as if learnt
         state.magnetic_norm[row], state.magnetic_dip[row] = 44.0, 1.0
-        state.x[row, 0:3] = np.nan  # the filter diverged
+        state.x[row] = np.nan  # the filter diverged (rate and quaternion)
         bank.set_state(state)
         feed(50, 1)
         assert worker.counters.restarts == 1
