@@ -486,6 +486,8 @@ def test_a_key_nobody_subscribes_to_is_not_sent_and_a_late_subscriber_gets_the_r
         finally:
             stop.set()
             thread.join()
+    # the replay has sent its last message: wait for it to arrive (the bus delivers in order)
+    wait_until(lambda: collector.items and collector.items[-1][1] == expected[-1])
     got = [data for _, data, _ in collector.items]
     # From the moment it matched, every message on the key, none skipped.
     assert 0 < len(got) < len(expected) - 30 and got == expected[-len(got) :]

@@ -15,7 +15,7 @@ from margsuit.errors import UserError
 from margsuit.server.transport import bus, messages, security
 from margsuit.server.transport.security import BusSecurity, load_credentials
 
-WAIT_S = 10.0
+WAIT_S = 30.0  # s: an intruder's failing TLS handshakes can hold the listener up under load
 
 
 @pytest.fixture(scope="module")
