@@ -13,21 +13,15 @@ files go (default a temporary folder; give one on the disk a studio records to).
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_recording import _publisher  # noqa: E402
-
-from margsuit.server.recording.mcap_io import open_recording  # noqa: E402
-from margsuit.server.recording.recorder import RecorderService  # noqa: E402
-from margsuit.server.transport import bus  # noqa: E402
+from bench_recording import record_session  # noqa: E402
 
 
 class TimedSync:
@@ -45,41 +39,14 @@ class TimedSync:
 
 
 def record_once(suits: int, rate_hz: float, seconds: float, folder: str, synced: bool) -> str:
-    endpoint = bus.free_tcp_endpoint()
     path = os.path.join(folder, f"fsync-{'on' if synced else 'off'}-{time.monotonic_ns()}.mcap")
     sync = TimedSync(synced)
-    context = multiprocessing.get_context("spawn")
-    ready, sent = context.Event(), context.Value("q", 0)
-    with bus.open_session(listen=[endpoint]) as session, RecorderService(session, path, {}, sync=sync) as recorder:
-        backlog = [0]
-        watching = threading.Event()
-
-        def watch() -> None:
-            while not watching.wait(0.05):
-                backlog[0] = max(backlog[0], len(recorder._queue))
-
-        watcher = threading.Thread(target=watch)
-        watcher.start()
-        process = context.Process(target=_publisher, args=(endpoint, suits, rate_hz, seconds, ready, sent))
-        process.start()
-        ready.wait(30)
-        started = time.perf_counter()
-        process.join()
-        deadline = time.monotonic() + 30
-        while recorder.received < sent.value and time.monotonic() < deadline:
-            time.sleep(0.05)
-        recorder.flush()
-        elapsed = time.perf_counter() - started
-        watching.set()
-        watcher.join()
-    with open_recording(path) as recording:
-        written = sum(1 for m in recording.messages() if m.topic.startswith("margsuit/") and "@control" not in m.topic)
-        size = recording.size
+    run = record_session(suits, rate_hz, seconds, path, sync=sync)
     os.remove(path)
     ms = np.array(sync.seconds) * 1e3
-    return (f"fsync {'on ' if synced else 'off'}: sent {sent.value}, written {written}, lost {sent.value - written}, "
-            f"largest backlog {backlog[0]} messages, file {size / 1e6:.1f} MB; {len(ms)} syncs, p50 {np.median(ms):.2f} ms, "
-            f"max {ms.max():.2f} ms, {ms.sum() / 1e3 / elapsed * 100:.2f} % of the writer's {elapsed:.1f} s")
+    return (f"fsync {'on ' if synced else 'off'}: sent {run.sent}, written {run.written}, lost {run.sent - run.written}, "
+            f"largest backlog {run.backlog} messages, file {run.size / 1e6:.1f} MB; {len(ms)} syncs, p50 {np.median(ms):.2f} ms, "
+            f"max {ms.max():.2f} ms, {ms.sum() / 1e3 / run.elapsed_s * 100:.2f} % of the writer's {run.elapsed_s:.1f} s")
 
 
 def main() -> None:

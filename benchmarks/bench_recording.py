@@ -24,12 +24,12 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
-
-from margsuit.server.transport import bus, messages
 from margsuit.server.recording.mcap_io import open_recording
 from margsuit.server.recording.recorder import RecorderService
+from margsuit.server.transport import bus, messages
 from margsuit.skeleton.segments import SEGMENTS
 
 
@@ -83,12 +83,25 @@ def _publisher(endpoint: str, suits: int, rate_hz: float, seconds: float, ready,
         time.sleep(0.5)
 
 
-def bench_record(suits: int, rate_hz: float, seconds: float) -> None:
+@dataclass
+class RecordRun:
+    """What one recording session of the publisher gave."""
+
+    sent: int
+    received: int
+    written: int  # margsuit messages in the finished file (the tf channel left out)
+    size: int  # bytes
+    backlog: int  # the writer's largest queue, messages
+    elapsed_s: float  # from the publisher's first message to the last one flushed
+
+
+def record_session(suits: int, rate_hz: float, seconds: float, path: str, sync=os.fsync) -> RecordRun:
+    """The publisher process feeding a RecorderService in this process (its flushes synced by ``sync``)."""
     endpoint = bus.free_tcp_endpoint()
-    path = os.path.join(tempfile.mkdtemp(), "bench.mcap")
     context = multiprocessing.get_context("spawn")
     ready, sent = context.Event(), context.Value("q", 0)
-    with bus.open_session(listen=[endpoint]) as session, RecorderService(session, path, {"bench": {"suits": suits}}) as recorder:
+    with bus.open_session(listen=[endpoint]) as session, \
+            RecorderService(session, path, {"bench": {"suits": suits}}, sync=sync) as recorder:
         backlog = [0]
         watching = threading.Event()
 
@@ -101,22 +114,29 @@ def bench_record(suits: int, rate_hz: float, seconds: float) -> None:
         process = context.Process(target=_publisher, args=(endpoint, suits, rate_hz, seconds, ready, sent))
         process.start()
         ready.wait(30)
+        started = time.perf_counter()
         process.join()
         deadline = time.monotonic() + 30
         while recorder.received < sent.value and time.monotonic() < deadline:
             time.sleep(0.05)
         recorder.flush()
+        elapsed = time.perf_counter() - started
         watching.set()
         watcher.join()
         received = recorder.received
     with open_recording(path) as recording:
         written = sum(1 for m in recording.messages() if m.topic.startswith("margsuit/") and "@control" not in m.topic)
         size = recording.size
+    return RecordRun(sent.value, received, written, size, backlog[0], elapsed)
+
+
+def bench_record(suits: int, rate_hz: float, seconds: float) -> None:
+    run = record_session(suits, rate_hz, seconds, os.path.join(tempfile.mkdtemp(), "bench.mcap"))
     wanted = suits * (len(SEGMENTS) * 2 + 1) * rate_hz
     print(
         f"record {suits} suits x 15 sensors x {rate_hz:g} Hz (imu + orientation + pose, {wanted:.0f} msg/s) for {seconds:g} s: "
-        f"sent {sent.value}, received {received}, written {written} (+ tf), lost {sent.value - written}, "
-        f"largest backlog {backlog[0]} messages, file {size / 1e6:.1f} MB"
+        f"sent {run.sent}, received {run.received}, written {run.written} (+ tf), lost {run.sent - run.written}, "
+        f"largest backlog {run.backlog} messages, file {run.size / 1e6:.1f} MB"
     )
 
 
@@ -145,11 +165,10 @@ def _report(label: str, recorded_s: float, ticks: int, runs: list[tuple[float, f
 
 def bench_reestimate(seconds: float, repeats: int) -> None:
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-    from test_recording import record, simulated_messages
-
     from margsuit.estimator import make_bank
     from margsuit.server.recording.reestimate import Reestimation, _decode_samples
     from margsuit.server.recording.replay import Replayer
+    from test_recording import record, simulated_messages
 
     rate_hz = 100.0
     ticks = int(seconds * rate_hz)

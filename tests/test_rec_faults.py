@@ -55,6 +55,18 @@ def csv_rows(folder) -> int:
     return total
 
 
+def assert_replay_skips_only(endpoint, damaged, per_chunk, bad, offset) -> None:
+    """A replay of ``damaged`` publishes every margsuit message but those of chunk ``bad``, and names the damage."""
+    import threading
+
+    replayed = lambda topics: sum(1 for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)  # noqa: E731
+    with bus.open_session(listen=[endpoint]) as session:
+        with Replayer(session, damaged, speed=0.0) as replayer:
+            replayer.run(threading.Event())
+            assert replayer.published == sum(replayed(topics) for topics in per_chunk) - replayed(per_chunk[bad])
+            assert offset in replayer.recording.damaged
+
+
 def test_a_damaged_chunk_is_skipped_with_a_warning_and_everything_after_it_is_read(chunked, tmp_path, run_cli, endpoint):
     path, chunks, per_chunk = chunked
     bad = 1  # the second chunk: there is data before and after it
@@ -79,14 +91,7 @@ def test_a_damaged_chunk_is_skipped_with_a_warning_and_everything_after_it_is_re
     assert csv_rows(tmp_path / "csv" / "suit0") == expected_rows
 
     # Replay: the messages after the damaged chunk go out too.
-    replayed = lambda topics: sum(1 for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)  # noqa: E731
-    with bus.open_session(listen=[endpoint]) as session:
-        with Replayer(session, damaged, speed=0.0) as replayer:
-            import threading
-
-            replayer.run(threading.Event())
-            assert replayer.published == sum(replayed(topics) for topics in per_chunk) - replayed(per_chunk[bad])
-            assert chunks[bad].offset in replayer.recording.damaged
+    assert_replay_skips_only(endpoint, damaged, per_chunk, bad, chunks[bad].offset)
 
     # Repair: the file is complete, but not whole; repaired, every other message is kept.
     result = run_cli("repair", damaged)
@@ -566,14 +571,7 @@ def test_a_damaged_record_header_is_skipped_like_a_damaged_chunk(chunked, tmp_pa
     assert csv_rows(tmp_path / "csv" / "suit0") == expected_rows
 
     # Replay: the messages after the damage go out too.
-    replayed = lambda topics: sum(1 for topic in topics if topic.startswith("margsuit/") and "/@" not in topic)  # noqa: E731
-    with bus.open_session(listen=[endpoint]) as session:
-        with Replayer(session, damaged, speed=0.0) as replayer:
-            import threading
-
-            replayer.run(threading.Event())
-            assert replayer.published == sum(replayed(topics) for topics in per_chunk) - replayed(per_chunk[bad])
-            assert chunks[bad].offset in replayer.recording.damaged
+    assert_replay_skips_only(endpoint, damaged, per_chunk, bad, chunks[bad].offset)
 
     # Re-estimation: the imu samples of every other chunk.
     out = tmp_path / "re.mcap"

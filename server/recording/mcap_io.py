@@ -252,14 +252,18 @@ class McapFile:
         before = after_time
         until = _LENGTH.unpack_from(head, _RECORD_HEAD.size)[0] if len(head) == _RECORD_HEAD.size + 16 and head[0] == Opcode.CHUNK else 0
         self.damaged[offset] = DamagedChunk(offset, end - offset, before, until, "a record header that does not hold")
-        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
-        span = ""
-        if first is not None and first <= before <= until:
-            span = f" ({(before - first) * 1e-9:.2f} s to {(until - first) * 1e-9:.2f} s into the recording)"
+        span = self._span_into(before, until)
         log.warning(
             "%s: the record header at byte %d is damaged: the %d bytes up to the next chunk, and their messages%s, are skipped",
             self.path, offset, end - offset, span,
         )
+
+    def _span_into(self, start_ns: int, end_ns: int) -> str:
+        """The part of a warning that says where in the recording, or "" when the times say nothing."""
+        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
+        if first is None or not first <= start_ns <= end_ns:
+            return ""
+        return f" ({(start_ns - first) * 1e-9:.2f} s to {(end_ns - first) * 1e-9:.2f} s into the recording)"
 
     def _parse_or_fail(self, opcode: int, body: bytes, record_offset: int) -> Any:
         try:
@@ -280,10 +284,7 @@ class McapFile:
         except Exception as error:  # noqa: BLE001 - any parse, decompression or CRC failure
             reason = str(error) or type(error).__name__
         damage = self.damaged[record_offset] = DamagedChunk(record_offset, _RECORD_HEAD.size + len(body), start, end, reason)
-        first = self.contents.start_time if self.contents.start_time is not None else self._scan_first
-        span = ""
-        if first is not None and first <= start <= end:
-            span = f" ({(start - first) * 1e-9:.2f} s to {(end - first) * 1e-9:.2f} s into the recording)"
+        span = self._span_into(start, end)
         log.warning(
             "%s: the chunk at byte %d (%d bytes) is damaged (%s): its messages%s are skipped",
             self.path, record_offset, damage.length, reason, span,
