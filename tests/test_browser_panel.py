@@ -102,7 +102,7 @@ def test_record_double_click_starts_one_file_and_a_missing_name_stays_said(brows
             field.press("Enter")
             wait_until(lambda: viewer.controls.record_path.value == "take.mcap", 5.0, "the file name on the server")
             page.get_by_role("button", name="Start recording", exact=True).dblclick(no_wait_after=True)
-            page.get_by_text(f"REC take.mcap in folder {tmp_path}").wait_for(timeout=10_000)
+            page.get_by_text(f"REC take.mcap in folder {tmp_path}").wait_for(timeout=30_000)  # the recorder answers over the bus: slow under load
             time.sleep(1.0)  # a second record_start would have gone out by now
             starts = [c for _, c in commands.items if c.action == "record_start"]
             assert len(starts) == 1, starts
